@@ -1,0 +1,63 @@
+"""ObjectSpec: the JSON-safe recipe from which an object asset is rebuilt exactly."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from .appearance import COLOURS, MATERIALS
+
+CATEGORIES = ("bowl", "bottle", "cup", "can", "mug", "camera")
+SPLITS = ("train", "test", "user")
+USER_CATEGORY = "object"  # category of a user mesh whose file stem names no known category
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object: a procedural shape (``split`` train/test) or a user mesh file (``split`` user).
+
+    ``scale`` multiplies the canonical (realistically sized, metres) shape; for a user mesh it
+    multiplies the file's units. ``mesh_path`` is set exactly when ``split == "user"``.
+    """
+
+    category: str
+    shape_id: int
+    split: str
+    scale: float
+    colour: str
+    material: str
+    mesh_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"unknown split {self.split!r}; expected one of {SPLITS}")
+        allowed = CATEGORIES + ((USER_CATEGORY,) if self.split == "user" else ())
+        if self.category not in allowed:
+            raise ValueError(f"unknown category {self.category!r}; expected one of {allowed}")
+        if self.colour not in COLOURS:
+            raise ValueError(f"unknown colour {self.colour!r}; expected one of {tuple(COLOURS)}")
+        if self.material not in MATERIALS:
+            raise ValueError(f"unknown material {self.material!r}; expected one of {MATERIALS}")
+        if isinstance(self.shape_id, bool) or not isinstance(self.shape_id, int) or self.shape_id < 0:
+            raise ValueError(f"shape_id must be a non-negative int, got {self.shape_id!r}")
+        if not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale) or self.scale <= 0:
+            raise ValueError(f"scale must be a positive finite number, got {self.scale!r}")
+        if (self.split == "user") != (self.mesh_path is not None):
+            raise ValueError("mesh_path must be given exactly when split == 'user'")
+        object.__setattr__(self, "scale", float(self.scale))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-safe dict; ``ObjectSpec.from_dict(s.to_dict()) == s``."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ObjectSpec":
+        """Inverse of :meth:`to_dict`; unknown or missing keys raise ``ValueError``."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown ObjectSpec keys {sorted(unknown)}")
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise ValueError(f"bad ObjectSpec dict {d!r}: {e}") from e

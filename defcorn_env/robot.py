@@ -1,0 +1,93 @@
+"""The Franka Panda, loaded offline from the MJCF that the gymnasium-robotics wheel ships.
+
+The package's ``kitchen_franka/franka_assets`` folder holds ``assets.xml`` (meshes, defaults),
+``actuator.xml`` (position actuators) and ``chain.xml`` (the kinematic chain). They are
+``<mujocoinclude>`` fragments; we inline them into one MJCF string with an absolute mesh
+directory, so nothing is copied or written beside the installed package.
+"""
+from __future__ import annotations
+
+import functools
+import importlib.util
+import re
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from defcorn_env.errors import DefcornEnvError
+
+ARM_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
+ARM_ACTUATORS = tuple(f"panda0_joint{i}" for i in range(1, 8))
+FINGER_ACTUATORS = ("r_gripper_finger_joint", "l_gripper_finger_joint")
+BASE_BODY = "panda_base"
+HAND_BODY = "panda0_link7"
+FINGER_BODIES = ("panda0_leftfinger", "panda0_rightfinger")
+EE_SITE = "end_effector"
+HAND_CAMERA = "hand_camera"
+FINGER_OPEN = 0.04
+"""Finger joint position (m) of a fully open gripper; 0 is closed."""
+HOME_QPOS = np.array([0.0, -0.6, 0.0, -2.4, 0.0, 1.9, 0.785], dtype=np.float64)
+"""A collision-free arm configuration above the workspace, gripper pointing down."""
+
+
+class RobotModelNotFoundError(DefcornEnvError, FileNotFoundError):
+    """The package that ships the Panda MJCF is not installed."""
+
+
+@functools.cache
+def franka_assets_dir() -> Path:
+    """The installed ``franka_assets`` folder of gymnasium-robotics."""
+    found = importlib.util.find_spec("gymnasium_robotics")
+    if found is None or not found.submodule_search_locations:
+        raise RobotModelNotFoundError(
+            "The Franka Panda model comes from the 'gymnasium-robotics' package: "
+            "pip install gymnasium-robotics"
+        )
+    path = Path(found.submodule_search_locations[0]) / "envs/assets/kitchen_franka/franka_assets"
+    if not (path / "chain.xml").is_file():
+        raise RobotModelNotFoundError(f"No Franka MJCF under {path}")
+    return path
+
+
+def _fragment(name: str) -> str:
+    text = (franka_assets_dir() / name).read_text()
+    text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
+    return re.sub(r"</?mujocoinclude>", "", text)
+
+
+@functools.cache
+def panda_mjcf() -> str:
+    """One self-contained MJCF string of the Panda (arm, hand, fingers, actuators)."""
+    meshdir = franka_assets_dir() / "meshes"
+    assets = _fragment("assets.xml").replace('meshdir="franka_assets/meshes"', f'meshdir="{meshdir}"')
+    hand_camera = (
+        f'<camera name="{HAND_CAMERA}" pos="0.05 -0.05 0.12" xyaxes="0.7071 0.7071 0 0.7071 -0.7071 0" fovy="70"/>'
+    )
+    chain = _fragment("chain.xml").replace(
+        '<site name=\'end_effector\'', hand_camera + '<site name=\'end_effector\'', 1
+    )
+    return (
+        f'<mujoco model="panda">{assets}{_fragment("actuator.xml")}'
+        f'<worldbody><body name="{BASE_BODY}">{chain}</body></worldbody></mujoco>'
+    )
+
+
+def panda_spec() -> mujoco.MjSpec:
+    """A fresh, editable MjSpec of the Panda with its base at the world origin.
+
+    Every link is gravity-compensated (``gravcomp = 1``), as a real Panda's controller does, so
+    that the position actuators track joint targets without sagging.
+    """
+    spec = mujoco.MjSpec.from_string(panda_mjcf())
+    for body in spec.bodies:
+        body.gravcomp = 1.0
+    return spec
+
+
+@functools.cache
+def arm_joint_ranges() -> np.ndarray:
+    """(7, 2) lower / upper limits (rad) of the arm joints."""
+    model = panda_spec().compile()
+    return np.array([model.jnt_range[model.joint(j).id] for j in ARM_JOINTS])

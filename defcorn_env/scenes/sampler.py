@@ -1,0 +1,81 @@
+"""Seeded sampling of settled table and shelf scenes with 1-7 objects."""
+from __future__ import annotations
+
+import numpy as np
+
+from defcorn_env.conventions import yaw_quat
+from defcorn_env.errors import InvalidSceneError
+from defcorn_env.objects import build_object, sample_object_spec
+from defcorn_env.render.cameras import CameraBounds, sample_cameras
+from defcorn_env.scenes.layouts import LAYOUTS
+from defcorn_env.scenes.settle import SettleReport, settle
+from defcorn_env.scenes.spec import SCENE_KINDS, PlacedObject, SceneSpec
+
+MAX_OBJECTS = 7
+_GAP = 0.015  # m between object footprints at placement
+_TOP_CLEARANCE = 0.04  # m of free height an object needs above itself on a shelf board
+
+
+def _footprint_radius(asset) -> float:
+    return float(np.linalg.norm(asset.mesh.vertices[:, :2], axis=1).max())
+
+
+def _place_objects(rng, surfaces, num_objects, split, categories, max_tries=60) -> tuple[PlacedObject, ...]:
+    placed: list[tuple[PlacedObject, np.ndarray, float]] = []
+    tries = 0
+    while len(placed) < num_objects and tries < max_tries * num_objects:
+        tries += 1
+        spec = sample_object_spec(rng, split=split, categories=categories)
+        asset = build_object(spec)
+        height = float(asset.mesh.vertices[:, 2].max())
+        radius = _footprint_radius(asset)
+        s = int(rng.integers(len(surfaces)))
+        surface = surfaces[s]
+        if height + _TOP_CLEARANCE > surface.clearance:
+            continue
+        lo = np.array(surface.min_xy) + radius
+        hi = np.array(surface.max_xy) - radius
+        if np.any(lo >= hi):
+            continue
+        xy = rng.uniform(lo, hi)
+        if any(p.surface == s and np.linalg.norm(xy - q) < radius + r + _GAP for p, q, r in placed):
+            continue
+        pos = (float(xy[0]), float(xy[1]), float(surface.height + 0.002))
+        quat = tuple(float(v) for v in yaw_quat(rng.uniform(-np.pi, np.pi)))
+        placed.append((PlacedObject(spec, pos, quat, s), xy, radius))
+    return tuple(p for p, _, _ in placed)
+
+
+def sample_scene(
+    seed: int,
+    kind: str | None = None,
+    num_objects: int | None = None,
+    num_views: int = 3,
+    split: str = "train",
+    categories: tuple[str, ...] | None = None,
+    camera_bounds: CameraBounds = CameraBounds(),
+    max_attempts: int = 10,
+) -> tuple[SceneSpec, SettleReport]:
+    """A settled scene, deterministic for ``seed``; ``kind``/``num_objects`` are drawn when None.
+
+    A layout that does not settle cleanly (an object dropped, floats, overlaps, or slid more than
+    5 cm) is resampled with the next sub-seed, up to ``max_attempts`` times.
+    """
+    if kind is not None and kind not in SCENE_KINDS:
+        raise InvalidSceneError(f"kind must be one of {SCENE_KINDS}, got {kind!r}")
+    if num_objects is not None and not 1 <= num_objects <= MAX_OBJECTS:
+        raise InvalidSceneError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
+    for attempt in range(max_attempts):
+        rng = np.random.default_rng([seed, attempt])
+        scene_kind = kind or SCENE_KINDS[int(rng.integers(len(SCENE_KINDS)))]
+        count = num_objects or int(rng.integers(1, MAX_OBJECTS + 1))
+        boxes, surfaces, robot_base, centre = LAYOUTS[scene_kind](rng)
+        objects = _place_objects(rng, surfaces, count, split, categories)
+        if len(objects) < count:
+            continue
+        cameras = sample_cameras(rng, num_views, np.array(centre), camera_bounds)
+        scene = SceneSpec(scene_kind, seed, boxes, surfaces, objects, cameras, robot_base, False, centre)
+        report = settle(scene)
+        if report.ok and np.all(report.displacement < 0.05):
+            return report.scene, report
+    raise InvalidSceneError(f"no scene with {num_objects or 'random'} objects settled cleanly for seed {seed}")

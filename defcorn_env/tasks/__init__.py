@@ -1,0 +1,1 @@
+"""Tasks: language commands and the success predicates that score them."""

@@ -1,0 +1,281 @@
+"""``defcorn/PickPlace-v0``: carry out a language pick-and-place command seen through 2-5 cameras.
+
+One action is a joint-space path for the 7 arm joints followed by a gripper command; an episode
+is a few such actions (e.g. reach + close, then carry + open). The observation carries only what
+a robot would have: images, camera parameters, the command, joint positions. Ground truth is in
+``info`` for evaluation and data generation.
+"""
+from __future__ import annotations
+
+import string
+from dataclasses import dataclass, replace
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from defcorn_env import conventions as C
+from defcorn_env import robot
+from defcorn_env.conventions import quat_to_matrix
+from defcorn_env.errors import InvalidActionError, InvalidSceneError
+from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, SceneRenderer
+from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
+from defcorn_env.tasks.commands import Command, sample_command
+from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
+
+FORWARD = np.array([1.0, 0.0])  # the robot base faces world +x
+COMMAND_CHARSET = string.ascii_letters + string.digits + " .,'-!?"
+MAX_COMMAND_LENGTH = 256
+
+
+@dataclass(frozen=True)
+class PickPlaceConfig:
+    """Settings of the pick-and-place task (data, not code)."""
+
+    scene_kind: str | None = None  # "table", "shelf", or None for either
+    num_objects: int | None = None  # 1-7, or None to draw it
+    num_views: int = 3  # fixed cameras, 2-5
+    hand_camera: bool = False  # append the hand camera as the last view
+    height: int = 128
+    width: int = 128
+    split: str = "train"  # object shapes: "train" or "test" (novel shapes)
+    template: str | None = None  # force one command template, e.g. "place_left"
+    max_waypoints: int = 64
+    max_actions: int = 4
+    joint_speed: float = 1.2  # rad/s of the fastest joint along a path
+    gripper_seconds: float = 0.6  # time given to the fingers after a path
+    lift_height: float = 0.10  # fetch / give: lift the target this much while holding it
+
+    def __post_init__(self):
+        if not MIN_VIEWS <= self.num_views <= MAX_VIEWS:
+            raise InvalidSceneError(f"num_views must be in [{MIN_VIEWS}, {MAX_VIEWS}], got {self.num_views}")
+
+    @property
+    def total_views(self) -> int:
+        return self.num_views + int(self.hand_camera)
+
+
+def default_config() -> PickPlaceConfig:
+    return PickPlaceConfig()
+
+
+def object_placements(built: SceneModel, data: mujoco.MjData) -> list[Placement]:
+    """World AABB and centroid of every object at the current ``data``."""
+    positions, quats = built.object_poses(data)
+    out = []
+    for asset, pos, quat in zip(built.assets, positions, quats):
+        rot = quat_to_matrix(quat)
+        verts = asset.mesh.vertices @ rot.T + pos
+        out.append(Placement(verts.min(0), verts.max(0), rot @ asset.centroid + pos, asset.category))
+    return out
+
+
+class PickPlaceEnv(gym.Env):
+    """Language-directed pick-and-place with a Franka Panda on a table or shelf."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: PickPlaceConfig | None = None, render_mode: str | None = None, **overrides):
+        self.config = replace(config or default_config(), **overrides)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        cfg, views = self.config, self.config.total_views
+        arm_range = robot.arm_joint_ranges()
+        self.observation_space = spaces.Dict({
+            C.OBS_IMAGES: spaces.Box(0, 255, (views, cfg.height, cfg.width, 3), np.uint8),
+            C.OBS_INTRINSICS: spaces.Box(-np.inf, np.inf, (views, 4), np.float32),
+            C.OBS_EXTRINSICS: spaces.Box(-np.inf, np.inf, (views, 4, 4), np.float32),
+            C.OBS_COMMAND: spaces.Text(MAX_COMMAND_LENGTH, min_length=1, charset=COMMAND_CHARSET),
+            C.OBS_QPOS: spaces.Box(-np.inf, np.inf, (9,), np.float32),
+        })
+        self.action_space = spaces.Dict({
+            "path": spaces.Box(
+                np.tile(arm_range[:, 0], (cfg.max_waypoints, 1)).astype(np.float32),
+                np.tile(arm_range[:, 1], (cfg.max_waypoints, 1)).astype(np.float32),
+                dtype=np.float32,
+            ),
+            "gripper": spaces.Discrete(2),  # 0 = open, 1 = close
+        })
+        self._arm_range = arm_range
+        self.scene: SceneSpec | None = None
+        self._built: SceneModel | None = None
+        self._renderer: SceneRenderer | None = None
+        self._viewer_renderer: mujoco.Renderer | None = None
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        cfg = self.config
+        scene_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31))
+        if "scene" in options:
+            scene = options["scene"]
+            if not isinstance(scene, SceneSpec):
+                raise InvalidSceneError("options['scene'] must be a SceneSpec")
+        else:
+            scene, _ = sample_scene(scene_seed, cfg.scene_kind, cfg.num_objects, cfg.num_views, cfg.split)
+        self._load(scene)
+        self.command = sample_command(
+            self._built.assets,
+            np.random.default_rng([scene.seed, 1]),
+            self._feasible,
+            template=options.get("template", cfg.template),
+        )
+        self._start = object_placements(self._built, self.data)
+        self._actions_taken = 0
+        return self._observation(), self._info(success=False)
+
+    def step(self, action):
+        if self._built is None:
+            raise RuntimeError("call reset() before step()")
+        path, close = self._validate(action)
+        self._follow(path)
+        self._actuate_gripper(close)
+        self._actions_taken += 1
+        success = self.success()
+        terminated = success
+        truncated = not success and self._actions_taken >= self.config.max_actions
+        return self._observation(), float(success), terminated, truncated, self._info(success)
+
+    def success(self) -> bool:
+        """Whether the command holds now, on the true object poses."""
+        cmd, now = self.command, object_placements(self._built, self.data)
+        held = self.is_held(cmd.target_index)
+        if cmd.relation is None:
+            return fetch_succeeded(now[cmd.target_index], self._start[cmd.target_index], held, self.config.lift_height)
+        resting = not held and self._object_speed(cmd.target_index) < 0.05
+        return resting and relation_holds(cmd.relation, now[cmd.target_index], now[cmd.goal_index], FORWARD)
+
+    def is_held(self, index: int) -> bool:
+        """True when both fingers touch object ``index``."""
+        model, data = self._built.model, self.data
+        body = self._built.object_bodies[index]
+        touched = set()
+        for i in range(data.ncon):
+            c = data.contact[i]
+            b1, b2 = model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]
+            if body in (b1, b2):
+                touched.add(b2 if b1 == body else b1)
+        return all(model.body(name).id in touched for name in robot.FINGER_BODIES)
+
+    # ------------------------------------------------------------------ internals
+    def _load(self, scene: SceneSpec) -> None:
+        self.close()
+        cfg = self.config
+        self.scene = scene
+        self._built = build_scene(scene, include_robot=True, render_size=(cfg.height, cfg.width))
+        model = self._built.model
+        self.data = mujoco.MjData(model)
+        self.data.qpos[self._built.arm_qpos] = robot.HOME_QPOS
+        self.data.qpos[self._built.finger_qpos] = robot.FINGER_OPEN
+        self.data.ctrl[self._built.arm_actuators] = robot.HOME_QPOS
+        self.data.ctrl[self._built.finger_actuators] = robot.FINGER_OPEN
+        mujoco.mj_forward(model, self.data)
+        self._renderer = SceneRenderer(model, cfg.height, cfg.width, self._built.geom_instance)
+        self._cameras = list(self._built.camera_names) + ([robot.HAND_CAMERA] if cfg.hand_camera else [])
+
+    def _feasible(self, target: int, goal: int) -> tuple[str, ...]:
+        placements = object_placements(self._built, self.data)
+        surface = self.scene.surfaces[self.scene.objects[goal].surface]
+        if self.scene.objects[target].surface != self.scene.objects[goal].surface and len(self.scene.surfaces) > 1:
+            return ()
+        return feasible_relations(placements[target], placements[goal], np.array(surface.min_xy), np.array(surface.max_xy), FORWARD)
+
+    def _validate(self, action) -> tuple[np.ndarray, bool]:
+        if not isinstance(action, dict) or set(action) != {"path", "gripper"}:
+            raise InvalidActionError("action must be a dict with keys 'path' (K, 7) and 'gripper' (0 open, 1 close)")
+        path = np.asarray(action["path"], dtype=np.float64)
+        if path.ndim == 1 and path.shape == (7,):
+            path = path[None]
+        if path.ndim != 2 or path.shape[1] != 7 or not 1 <= len(path) <= self.config.max_waypoints:
+            raise InvalidActionError(f"path must have shape (K, 7) with 1 <= K <= {self.config.max_waypoints}, got {path.shape}")
+        if not np.all(np.isfinite(path)):
+            raise InvalidActionError("path contains NaN or inf")
+        lo, hi = self._arm_range[:, 0], self._arm_range[:, 1]
+        bad = (path < lo - 1e-6) | (path > hi + 1e-6)
+        if bad.any():
+            k, j = np.argwhere(bad)[0]
+            raise InvalidActionError(
+                f"waypoint {k} joint {j + 1} = {path[k, j]:.4f} rad is outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]"
+            )
+        gripper = int(np.asarray(action["gripper"]).item())
+        if gripper not in (0, 1):
+            raise InvalidActionError(f"gripper must be 0 (open) or 1 (close), got {action['gripper']!r}")
+        return path, bool(gripper)
+
+    def _follow(self, path: np.ndarray) -> None:
+        model, data, dt = self._built.model, self.data, self._built.model.opt.timestep
+        current = data.ctrl[self._built.arm_actuators].copy()
+        for waypoint in path:
+            steps = max(1, int(np.ceil(np.abs(waypoint - current).max() / self.config.joint_speed / dt)))
+            for alpha in np.arange(1, steps + 1) / steps:
+                data.ctrl[self._built.arm_actuators] = current + alpha * (waypoint - current)
+                mujoco.mj_step(model, data)
+            current = waypoint
+        for _ in range(int(0.2 / dt)):  # let the arm catch up with the last waypoint
+            mujoco.mj_step(model, data)
+
+    def _actuate_gripper(self, close: bool) -> None:
+        model, data = self._built.model, self.data
+        data.ctrl[self._built.finger_actuators] = 0.0 if close else robot.FINGER_OPEN
+        for _ in range(int(self.config.gripper_seconds / model.opt.timestep)):
+            mujoco.mj_step(model, data)
+
+    def _object_speed(self, index: int) -> float:
+        model = self._built.model
+        dof = model.jnt_dofadr[model.body_jntadr[self._built.object_bodies[index]]]
+        return float(np.linalg.norm(self.data.qvel[dof:dof + 3]))
+
+    def _qpos(self) -> np.ndarray:
+        return np.concatenate([self.data.qpos[self._built.arm_qpos], self.data.qpos[self._built.finger_qpos]]).astype(np.float32)
+
+    def _observation(self) -> dict:
+        views = self._renderer.render(self.data, self._cameras)
+        return {
+            C.OBS_IMAGES: views.rgb,
+            C.OBS_INTRINSICS: views.intrinsics,
+            C.OBS_EXTRINSICS: views.extrinsics,
+            C.OBS_COMMAND: self.command.text,
+            C.OBS_QPOS: self._qpos(),
+        }
+
+    def _info(self, success: bool) -> dict:
+        views = self._renderer.render(self.data, self._cameras, depth=True, masks=True)
+        positions, quats = self._built.object_poses(self.data)
+        assets = self._built.assets
+        return {
+            "success": success,
+            "command": self.command.to_dict(),
+            "object_ids": [f"obj{k}" for k in range(len(assets))],
+            "categories": [a.category for a in assets],
+            "phrases": [a.phrase for a in assets],
+            "object_specs": [p.object.to_dict() for p in self.scene.objects],
+            "object_poses": np.concatenate([positions, quats], axis=1).astype(np.float32),  # (K, 7)
+            "masks": views.masks,
+            "depth": views.depth,
+            "scene": self.scene.to_dict(),
+            "held": self.is_held(self.command.target_index),
+            "actions_taken": self._actions_taken,
+        }
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self._built is None:
+            return None
+        if self._viewer_renderer is None:
+            self._viewer_renderer = mujoco.Renderer(self._built.model, 240, 320)
+        cam = mujoco.MjvCamera()
+        cam.lookat[:] = self.scene.workspace_center
+        cam.distance, cam.azimuth, cam.elevation = 1.9, 200.0, -30.0
+        self._viewer_renderer.update_scene(self.data, camera=cam)
+        return self._viewer_renderer.render().copy()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._viewer_renderer is not None:
+            self._viewer_renderer.close()
+            self._viewer_renderer = None
+
