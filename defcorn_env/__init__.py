@@ -1,5 +1,10 @@
 """defcorn_env: MuJoCo scenes, cameras and gymnasium tasks for DEF-oriCORN."""
-from gymnasium.envs.registration import register
+import os
+
+# Offscreen rendering needs a GL backend chosen before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from gymnasium.envs.registration import register  # noqa: E402
 
 register(id="defcorn/PickPlace-v0", entry_point="defcorn_env.tasks.pick_place:PickPlaceEnv")
 

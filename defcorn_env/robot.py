@@ -28,8 +28,9 @@ EE_SITE = "end_effector"
 HAND_CAMERA = "hand_camera"
 FINGER_OPEN = 0.04
 """Finger joint position (m) of a fully open gripper; 0 is closed."""
-HOME_QPOS = np.array([0.0, -0.6, 0.0, -2.4, 0.0, 1.9, 0.785], dtype=np.float64)
-"""A collision-free arm configuration above the workspace, gripper pointing down."""
+HOME_QPOS = np.array([0.0, -1.2, 0.0, -2.8, 0.0, 1.6, 0.785], dtype=np.float64)
+"""A tucked arm configuration (hand 0.33 m ahead, 0.68 m above the base, pointing down) clear of
+tables and shelves."""
 
 
 class RobotModelNotFoundError(DefcornEnvError, FileNotFoundError):

@@ -37,8 +37,10 @@ def contact_sheet(rows: list[dict], path: str | Path, dpi: int = 110) -> Path:
     import matplotlib.pyplot as plt
 
     num_cols = max(len(r["images"]) for r in rows)
-    fig, axes = plt.subplots(len(rows), num_cols, figsize=(2.6 * num_cols, 2.9 * len(rows)), squeeze=False)
+    fig, axes = plt.subplots(len(rows), num_cols, figsize=(3.0 * num_cols, 3.6 * len(rows)), squeeze=False)
+    fig.subplots_adjust(left=0.02, right=0.98, top=1 - 0.45 / len(rows), bottom=0.02, wspace=0.05, hspace=0.55)
     for r, row in enumerate(rows):
+        labels = row.get("labels", [])
         for v in range(num_cols):
             ax = axes[r, v]
             ax.axis("off")
@@ -48,12 +50,12 @@ def contact_sheet(rows: list[dict], path: str | Path, dpi: int = 110) -> Path:
             ax.imshow(overlay_masks(row["images"][v], mask))
             for k in np.unique(mask[mask > 0]):
                 ys, xs = np.nonzero(mask == k)
-                label = row.get("labels", [])[k - 1] if k - 1 < len(row.get("labels", [])) else str(k)
-                ax.text(xs.mean(), ys.mean(), label, fontsize=5.5, ha="center", va="center",
-                        bbox=dict(boxstyle="round,pad=0.15", fc="white", alpha=0.7, lw=0))
-            ax.set_title(f"view {v}", fontsize=7)
-        axes[r, 0].text(0.0, 1.18, row["title"], transform=axes[r, 0].transAxes, fontsize=9, fontweight="bold")
-    fig.tight_layout()
+                ax.text(xs.mean(), ys.mean(), str(k), fontsize=7, ha="center", va="center",
+                        bbox=dict(boxstyle="round,pad=0.12", fc="white", alpha=0.75, lw=0))
+            ax.set_title(f"view {v}", fontsize=8)
+        axes[r, 0].annotate(row["title"], (0.0, 1.32), xycoords="axes fraction", fontsize=10, fontweight="bold")
+        legend = "   ".join(f"{k}: {name}" for k, name in enumerate(labels, start=1))
+        axes[r, 0].annotate(legend, (0.0, 1.16), xycoords="axes fraction", fontsize=7.5)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)

@@ -17,10 +17,12 @@ import trimesh
 from ..paths import ASSETS_DIR, cache_dir as user_cache_dir
 
 SHIPPED_CACHE_DIR = ASSETS_DIR / "coacd_cache"
+# preprocess "off": inputs are already watertight manifolds (checked before decomposing);
+# decimate: coacd enforces max_ch_vertex only with it.
 COACD_PARAMS: dict[str, object] = {
-    "threshold": 0.1, "max_convex_hull": 8, "max_ch_vertex": 32, "preprocess_mode": "auto",
-    "preprocess_resolution": 30, "resolution": 1000, "mcts_nodes": 15, "mcts_iterations": 60,
-    "mcts_max_depth": 2, "seed": 0,
+    "threshold": 0.1, "max_convex_hull": 8, "max_ch_vertex": 32, "preprocess_mode": "off",
+    "resolution": 500, "mcts_nodes": 10, "mcts_iterations": 30, "mcts_max_depth": 2, "decimate": True,
+    "seed": 0,
 }
 _KEY_VERSION = "defcorn-coacd-v1"
 

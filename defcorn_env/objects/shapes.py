@@ -22,7 +22,7 @@ from .spec import CATEGORIES
 
 NUM_BANDS = 10
 TEST_BANDS = (2, 7)
-LIBRARY_SIZE = {"train": 48, "test": 12}
+LIBRARY_SIZE = {"train": 64, "test": 16}
 _SEED_BASE = 0x0DEFC0
 _SECTIONS = 40
 
@@ -131,7 +131,8 @@ _DRAWS: dict[str, Callable[[float, np.random.Generator], dict[str, float]]] = {
 def _revolve(profile: list[tuple[float, float]] | np.ndarray) -> trimesh.Trimesh:
     """Revolve a (K, 2) (r, z) profile that starts and ends on the axis into a closed solid."""
     pts = np.asarray(profile, dtype=np.float64)
-    pts = np.vstack([pts, pts[:1]])
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    pts = np.vstack([pts[:1], pts[1:][step > 1e-5], pts[:1]])
     mesh = trimesh.creation.revolve(pts, sections=_SECTIONS)
     mesh.merge_vertices()
     if mesh.volume < 0:
@@ -144,7 +145,7 @@ def _hollow_profile(outer: np.ndarray, normals: np.ndarray, wall: float, floor: 
     inner wall (outer offset by ``wall`` along inward ``normals``) -> inner floor at ``floor`` -> axis."""
     height = outer[-1, 1]
     inner = outer + wall * normals
-    keep = (inner[:, 1] > floor) & (inner[:, 1] < height)
+    keep = (inner[:, 1] > floor + 1e-4) & (inner[:, 1] < height - 1e-4)
     first, last = np.argmax(keep), len(keep) - 1 - np.argmax(keep[::-1])
 
     def cross(i: int, j: int, z: float) -> np.ndarray:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -38,12 +39,13 @@ class ObjectSpec:
             raise ValueError(f"unknown colour {self.colour!r}; expected one of {tuple(COLOURS)}")
         if self.material not in MATERIALS:
             raise ValueError(f"unknown material {self.material!r}; expected one of {MATERIALS}")
-        if isinstance(self.shape_id, bool) or not isinstance(self.shape_id, int) or self.shape_id < 0:
+        if isinstance(self.shape_id, bool) or not isinstance(self.shape_id, numbers.Integral) or self.shape_id < 0:
             raise ValueError(f"shape_id must be a non-negative int, got {self.shape_id!r}")
-        if not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale) or self.scale <= 0:
+        if not isinstance(self.scale, numbers.Real) or not math.isfinite(self.scale) or self.scale <= 0:
             raise ValueError(f"scale must be a positive finite number, got {self.scale!r}")
         if (self.split == "user") != (self.mesh_path is not None):
             raise ValueError("mesh_path must be given exactly when split == 'user'")
+        object.__setattr__(self, "shape_id", int(self.shape_id))
         object.__setattr__(self, "scale", float(self.scale))
 
     def to_dict(self) -> dict[str, Any]:

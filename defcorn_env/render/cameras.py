@@ -41,11 +41,13 @@ class CameraBounds:
     """Where fixed cameras may stand, in spherical coordinates around the workspace centre.
 
     Azimuth 0 looks from the robot's side (-x) towards +x; cameras stay on the robot's half
-    so that they see the faces of shelf compartments.
+    so that they see the faces of shelf compartments, and keep ``robot_gap_deg`` away from
+    azimuth 0, where the arm would block the view.
     """
 
-    distance: tuple[float, float] = (0.75, 1.2)
-    azimuth_deg: tuple[float, float] = (-70.0, 70.0)
+    distance: tuple[float, float] = (0.65, 1.05)
+    azimuth_deg: tuple[float, float] = (-80.0, 80.0)
+    robot_gap_deg: float = 22.0
     elevation_deg: tuple[float, float] = (20.0, 55.0)
     target_jitter: float = 0.05
     fovy_deg: tuple[float, float] = (45.0, 55.0)
@@ -57,11 +59,13 @@ def sample_cameras(
     """``num_views`` cameras facing ``center`` (3,), spread in azimuth so that views differ."""
     if not MIN_VIEWS <= num_views <= MAX_VIEWS:
         raise InvalidCameraError(f"num_views must be in [{MIN_VIEWS}, {MAX_VIEWS}], got {num_views}")
-    lo, hi = np.deg2rad(bounds.azimuth_deg)
+    gap = bounds.robot_gap_deg
+    lo, hi = bounds.azimuth_deg[0] + gap, bounds.azimuth_deg[1] - gap
     edges = np.linspace(lo, hi, num_views + 1)
     cameras = []
     for i in range(num_views):
-        azimuth = rng.uniform(edges[i], edges[i + 1])
+        folded = rng.uniform(edges[i], edges[i + 1])  # an azimuth with the gap around 0 cut out
+        azimuth = np.deg2rad(folded + np.sign(folded) * gap)
         elevation = np.deg2rad(rng.uniform(*bounds.elevation_deg))
         distance = rng.uniform(*bounds.distance)
         target = np.asarray(center, float) + rng.uniform(-bounds.target_jitter, bounds.target_jitter, 3)

@@ -1,15 +1,12 @@
 """Offscreen RGB, depth and instance-mask rendering of a compiled scene (EGL / OSMesa on a CPU)."""
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from defcorn_env.conventions import extrinsics_from_mujoco, intrinsics_from_fovy
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @dataclass(frozen=True)
@@ -46,7 +43,14 @@ class SceneRenderer:
             )
         self.model = model
         self.height, self.width = height, width
-        self._renderer = mujoco.Renderer(model, height, width)
+        try:
+            self._renderer = mujoco.Renderer(model, height, width)
+        except mujoco.FatalError as err:
+            raise RuntimeError(
+                "MuJoCo found no OpenGL context. Offscreen rendering needs MUJOCO_GL=egl (or osmesa) "
+                "in the environment before mujoco is first imported: export MUJOCO_GL=egl, or import "
+                "defcorn_env before mujoco / mink."
+            ) from err
         self._flags = {mujoco.mjtRndFlag.mjRND_SHADOW: shadows, mujoco.mjtRndFlag.mjRND_REFLECTION: reflections}
         self._geom_instance = (
             np.zeros(model.ngeom, np.int32) if geom_instance is None else np.asarray(geom_instance, np.int32)

@@ -1,0 +1,21 @@
+"""Procedural object library (bowl, bottle, cup, can, mug, camera) and user meshes.
+
+``build_object(spec)`` realises an ``ObjectSpec`` as an ``ObjectAsset``: watertight mesh,
+coacd convex parts (cached on disk), volumetric centroid, representative points and a surface
+sampler. Train and test shapes have disjoint parameters (see ``shapes``).
+"""
+from .appearance import COLOURS, MATERIALS, material_params, object_rgba
+from .asset import NUM_REP_POINTS, ObjectAsset, build_object, representative_points, sample_object_spec
+from .decompose import COACD_PARAMS, SHIPPED_CACHE_DIR, DecompositionFallbackWarning, convex_parts, mesh_key
+from .folder import load_mesh_folder
+from .shapes import SIZE_RANGES, TEST_BANDS, canonical_mesh, library_shape_ids, shape_params
+from .spec import CATEGORIES, SPLITS, USER_CATEGORY, ObjectSpec
+from .usermesh import load_user_mesh
+
+__all__ = [
+    "CATEGORIES", "COACD_PARAMS", "COLOURS", "MATERIALS", "NUM_REP_POINTS", "SHIPPED_CACHE_DIR",
+    "SIZE_RANGES", "SPLITS", "TEST_BANDS", "USER_CATEGORY", "DecompositionFallbackWarning",
+    "ObjectAsset", "ObjectSpec", "build_object", "canonical_mesh", "convex_parts",
+    "library_shape_ids", "load_mesh_folder", "load_user_mesh", "material_params", "mesh_key",
+    "object_rgba", "representative_points", "sample_object_spec", "shape_params",
+]

@@ -1,0 +1,170 @@
+"""defcorn/PickPlace-v0: spaces, determinism, bad actions, and scripted episodes under physics."""
+import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
+
+import gymnasium as gym
+import mink
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from defcorn_env import robot
+from defcorn_env.errors import InvalidActionError
+from defcorn_env.tasks.commands import TEMPLATES
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # end-effector z pointing down
+
+
+def make(**overrides):
+    return gym.make("defcorn/PickPlace-v0", **overrides).unwrapped
+
+
+class ArmIK:
+    """Scripted joint targets from ground truth: mink on a Panda-only model at the scene's base."""
+
+    def __init__(self, base):
+        spec = robot.panda_spec()
+        spec.body(robot.BASE_BODY).pos = base
+        self.model = spec.compile()
+        self.config = mink.Configuration(self.model)
+
+    def solve(self, position, q_start):
+        self.config.update(np.concatenate([q_start, [robot.FINGER_OPEN] * 2]))
+        task = mink.FrameTask(robot.EE_SITE, "site", position_cost=1.0, orientation_cost=1.0)
+        task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(DOWN), position))
+        for _ in range(300):
+            velocity = mink.solve_ik(self.config, [task], 0.05, "daqp", limits=[mink.ConfigurationLimit(self.model)])
+            self.config.integrate_inplace(velocity, 0.05)
+            if np.linalg.norm(task.compute_error(self.config)) < 1e-3:
+                return self.config.q[:7].copy()
+        raise AssertionError(f"IK did not reach {position}")
+
+
+def grasp_point(env, index):
+    pos = env.unwrapped._built.object_poses(env.unwrapped.data)[0][index]
+    top = env.unwrapped._built.assets[index].mesh.vertices[:, 2].max()
+    return pos + np.array([0.0, 0.0, max(0.55 * top, 0.05)])  # fingertips reach ~4 cm past the site
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make(num_views=2, height=64, width=64)
+    yield e
+    e.close()
+
+
+def test_check_env_passes():
+    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=48, num_objects=2, scene_kind="table")
+    check_env(e.unwrapped, skip_render_check=True)
+    e.close()
+
+
+def test_observation_matches_space_and_hides_ground_truth(env):
+    obs, info = env.reset(seed=5)
+    assert env.observation_space.contains(obs)
+    assert set(obs) == {"images", "intrinsics", "extrinsics", "command", "qpos"}
+    assert obs["images"].shape == (2, 64, 64, 3) and obs["images"].dtype == np.uint8
+    assert info["masks"].shape == (2, 64, 64)
+    assert info["object_poses"].shape == (len(info["categories"]), 7)
+    assert obs["command"] == info["command"]["text"]
+
+
+def test_same_seed_same_scene_images_and_command():
+    a, b = make(num_views=2, height=48, width=48), make(num_views=2, height=48, width=48)
+    obs_a, info_a = a.reset(seed=11)
+    obs_b, info_b = b.reset(seed=11)
+    np.testing.assert_array_equal(obs_a["images"], obs_b["images"])
+    assert obs_a["command"] == obs_b["command"]
+    assert info_a["scene"] == info_b["scene"]
+    obs_c, _ = b.reset(seed=12)
+    assert not np.array_equal(obs_a["images"], obs_c["images"])
+    a.close(), b.close()
+
+
+def test_robot_starts_clear_of_the_scene(env):
+    for seed in range(4):
+        env.reset(seed=seed)
+        model, data = env._built.model, env.data
+        robot_bodies = {model.body(b).id for b in (robot.BASE_BODY, *[f"panda0_link{i}" for i in range(8)], *robot.FINGER_BODIES)}
+        for c in data.contact[: data.ncon]:
+            pair = {model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]}
+            assert not (pair & robot_bodies) or c.dist > -1e-3, f"seed {seed}: robot touches the scene at reset"
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        ({"path": np.zeros((3, 6)), "gripper": 0}, "shape"),
+        ({"path": np.full((2, 7), np.nan), "gripper": 0}, "NaN"),
+        ({"path": np.tile(robot.HOME_QPOS, (2, 1)) + [0, 0, 0, 5.0, 0, 0, 0], "gripper": 0}, "joint 4"),
+        ({"path": robot.HOME_QPOS[None], "gripper": 3}, "gripper"),
+        ({"path": robot.HOME_QPOS[None]}, "keys"),
+    ],
+)
+def test_bad_actions_are_clear_errors(env, action, message):
+    env.reset(seed=0)
+    with pytest.raises(InvalidActionError, match=message):
+        env.step(action)
+
+
+def test_every_template_can_be_requested(env):
+    seen = set()
+    for template in TEMPLATES:
+        for seed in range(20):
+            try:
+                _, info = env.reset(seed=seed, options={"template": template})
+            except Exception:
+                continue
+            assert info["command"]["template"] == template
+            seen.add(template)
+            break
+    assert seen == set(TEMPLATES)
+
+
+def test_rgb_array_render():
+    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=48, render_mode="rgb_array")
+    e.reset(seed=1)
+    frame = e.render()
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    e.close()
+
+
+def test_scripted_fetch_lifts_and_holds_the_target():
+    env = make(scene_kind="table", num_objects=1, template="fetch", num_views=2, height=48, width=48)
+    obs, info = env.reset(seed=3)
+    assert info["categories"] == ["can"]
+    ik = ArmIK(env.scene.robot_base)
+    grasp = grasp_point(env, 0)
+    q_pre = ik.solve(grasp + [0, 0, 0.15], obs["qpos"][:7].astype(float))
+    q_grasp = ik.solve(grasp, q_pre)
+    obs, reward, terminated, _, info = env.step({"path": np.stack([q_pre, q_grasp]), "gripper": 1})
+    assert info["held"] and reward == 0.0 and not terminated
+    obs, reward, terminated, _, info = env.step({"path": ik.solve(grasp + [0, 0, 0.2], q_grasp)[None], "gripper": 1})
+    assert info["held"] and reward == 1.0 and terminated
+
+
+def test_scripted_place_left_succeeds_and_wrong_side_fails():
+    for target_side, expect in ((0.16, 1.0), (-0.16, 0.0)):
+        env = make(scene_kind="table", num_objects=1, template="fetch", num_views=2, height=48, width=48)
+        obs, info = env.reset(seed=3)
+        scene = env.scene
+        # Re-use the scene with a second object next to the first and ask for "left of" it.
+        from dataclasses import replace
+        from defcorn_env.objects import ObjectSpec
+        from defcorn_env.scenes import PlacedObject
+        can = scene.objects[0]
+        bowl = PlacedObject(ObjectSpec("bowl", 0, "train", 1.0, "blue", "matte"), (can.pos[0], can.pos[1] + 0.2, can.pos[2]))
+        env.reset(seed=3, options={"scene": replace(scene, objects=(can, bowl)), "template": "place_left"})
+        assert env.command.target_index == 0 and env.command.goal_index == 1
+        ik = ArmIK(scene.robot_base)
+        grasp = grasp_point(env, 0)
+        q = ik.solve(grasp + [0, 0, 0.15], env._qpos()[:7].astype(float))
+        q_grasp = ik.solve(grasp, q)
+        env.step({"path": np.stack([q, q_grasp]), "gripper": 1})
+        goal_xy = env._built.object_poses(env.data)[0][1][:2]
+        drop = np.array([goal_xy[0], goal_xy[1] + target_side, grasp[2] + 0.005])
+        q_up = ik.solve(grasp + [0, 0, 0.15], q_grasp)
+        q_over = ik.solve(drop + [0, 0, 0.15], q_up)
+        q_down = ik.solve(drop, q_over)
+        _, reward, _, _, info = env.step({"path": np.stack([q_up, q_over, q_down]), "gripper": 0})
+        assert reward == expect, (target_side, info["object_poses"])
+        env.close()
