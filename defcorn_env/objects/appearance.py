@@ -22,7 +22,7 @@ COLOURS: dict[str, tuple[float, float, float, float]] = {
 # MuJoCo <material> fields per material, plus the factor applied to the colour's alpha.
 _MATERIAL_PARAMS: dict[str, dict[str, float]] = {
     "matte": {"specular": 0.0, "shininess": 0.0, "reflectance": 0.0, "alpha": 1.0},
-    "shiny": {"specular": 1.0, "shininess": 0.9, "reflectance": 0.3, "alpha": 1.0},
+    "shiny": {"specular": 1.0, "shininess": 0.12, "reflectance": 0.3, "alpha": 1.0},
     "transparent": {"specular": 0.6, "shininess": 0.8, "reflectance": 0.1, "alpha": 0.4},
 }
 

@@ -83,13 +83,14 @@ def _add_world(spec: mujoco.MjSpec, scene: SceneSpec, render_size: tuple[int, in
     spec.visual.global_.offwidth = max(render_size[1], 640)
     spec.visual.headlight.ambient = (0.35, 0.35, 0.35)
     spec.visual.headlight.diffuse = (0.4, 0.4, 0.4)
+    spec.visual.headlight.specular = (0.5, 0.5, 0.5)  # a highlight facing each camera tells shiny from matte
     spec.add_texture(name="floor_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
                      rgb1=(0.32, 0.34, 0.36), rgb2=(0.26, 0.28, 0.3), width=256, height=256)
     spec.add_material(name="floor_mat", textures=["", "floor_tex"], texrepeat=(6, 6))
     world = spec.worldbody
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=(4, 4, 0.1), material="floor_mat")
-    world.add_light(name="key", pos=(0.6, -1.0, 2.5), dir=(0.0, 0.4, -1.0), diffuse=(0.6, 0.6, 0.6), specular=(0.5, 0.5, 0.5))
-    world.add_light(name="fill", pos=(0.6, 1.0, 2.5), dir=(0.0, -0.4, -1.0), diffuse=(0.4, 0.4, 0.4), specular=(0.3, 0.3, 0.3))
+    world.add_light(name="key", pos=(0.6, -1.0, 2.5), dir=(0.0, 0.4, -1.0), diffuse=(0.6, 0.6, 0.6), specular=(0.9, 0.9, 0.9))
+    world.add_light(name="fill", pos=(0.6, 1.0, 2.5), dir=(0.0, -0.4, -1.0), diffuse=(0.4, 0.4, 0.4), specular=(0.6, 0.6, 0.6))
     for box in scene.boxes:
         world.add_geom(name=box.name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=box.pos, size=box.half, rgba=box.rgba, friction=(1.0, 0.01, 0.001))
     for cam in scene.cameras:

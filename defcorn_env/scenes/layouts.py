@@ -1,8 +1,11 @@
 """Procedural supports: tables of random size and shelves with 2-3 boards."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from defcorn_env.render.cameras import CameraBounds
 from defcorn_env.scenes.spec import BoxSpec, SupportSurface
 
 WOOD = (0.55, 0.42, 0.30, 1.0)
@@ -10,12 +13,28 @@ SHELF_WOOD = (0.72, 0.66, 0.58, 1.0)
 PEDESTAL = (0.2, 0.2, 0.22, 1.0)
 
 
+TABLE_CAMERAS = CameraBounds()
+SHELF_CAMERAS = CameraBounds(distance=(0.8, 1.15), azimuth_deg=(-55.0, 55.0), elevation_deg=(2.0, 25.0), robot_gap_deg=14.0)
+"""Shelf cameras stand lower and more in front, to look into the compartments past the walls."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A sampled support structure: static boxes, surfaces to place on, robot base, camera aim."""
+
+    boxes: tuple[BoxSpec, ...]
+    surfaces: tuple[SupportSurface, ...]
+    robot_base: tuple[float, float, float]
+    workspace_center: tuple[float, float, float]
+    camera_bounds: CameraBounds
+
+
 def _f(*values) -> tuple[float, ...]:
     return tuple(float(v) for v in values)
 
 
-def sample_table(rng: np.random.Generator) -> tuple[tuple[BoxSpec, ...], tuple[SupportSurface, ...], tuple, tuple]:
-    """A table whose near edge carries the robot base. Returns boxes, surfaces, robot base, workspace centre."""
+def sample_table(rng: np.random.Generator) -> Layout:
+    """A table of random size and height whose near edge carries the robot base."""
     height = rng.uniform(0.68, 0.80)
     far_x = rng.uniform(0.85, 1.05)
     near_x = -0.3
@@ -31,10 +50,10 @@ def sample_table(rng: np.random.Generator) -> tuple[tuple[BoxSpec, ...], tuple[S
         boxes.append(BoxSpec(f"table_leg{i}", pos, _f(leg, leg, (height - thick) / 2), colour))
     reach_x = (0.33, min(0.75, far_x - 0.08))
     surface = SupportSurface(height, _f(reach_x[0], -0.32), _f(reach_x[1], 0.32), clearance=1.0)
-    return tuple(boxes), (surface,), _f(0.0, 0.0, height), _f(0.55, 0.0, height + 0.06)
+    return Layout(tuple(boxes), (surface,), _f(0.0, 0.0, height), _f(0.55, 0.0, height + 0.06), TABLE_CAMERAS)
 
 
-def sample_shelf(rng: np.random.Generator) -> tuple[tuple[BoxSpec, ...], tuple[SupportSurface, ...], tuple, tuple]:
+def sample_shelf(rng: np.random.Generator) -> Layout:
     """A shelf in front of the robot (on a pedestal) with 2-3 boards, side walls, back and top."""
     base_height = rng.uniform(0.35, 0.45)
     front_x = rng.uniform(0.42, 0.55)
@@ -62,7 +81,7 @@ def sample_shelf(rng: np.random.Generator) -> tuple[tuple[BoxSpec, ...], tuple[S
         for top in tops
     )
     centre = _f(cx - 0.05, 0.0, float(tops.mean()) + 0.08)
-    return tuple(boxes), surfaces, _f(0.0, 0.0, base_height), centre
+    return Layout(tuple(boxes), surfaces, _f(0.0, 0.0, base_height), centre, SHELF_CAMERAS)
 
 
 LAYOUTS = {"table": sample_table, "shelf": sample_shelf}

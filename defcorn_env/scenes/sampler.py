@@ -53,10 +53,12 @@ def sample_scene(
     num_views: int = 3,
     split: str = "train",
     categories: tuple[str, ...] | None = None,
-    camera_bounds: CameraBounds = CameraBounds(),
+    camera_bounds: CameraBounds | None = None,
     max_attempts: int = 10,
 ) -> tuple[SceneSpec, SettleReport]:
     """A settled scene, deterministic for ``seed``; ``kind``/``num_objects`` are drawn when None.
+
+    ``camera_bounds`` overrides the layout's own (tables and shelves are seen from different places).
 
     A layout that does not settle cleanly (an object dropped, floats, overlaps, or slid more than
     5 cm) is resampled with the next sub-seed, up to ``max_attempts`` times.
@@ -69,12 +71,13 @@ def sample_scene(
         rng = np.random.default_rng([seed, attempt])
         scene_kind = kind or SCENE_KINDS[int(rng.integers(len(SCENE_KINDS)))]
         count = num_objects or int(rng.integers(1, MAX_OBJECTS + 1))
-        boxes, surfaces, robot_base, centre = LAYOUTS[scene_kind](rng)
-        objects = _place_objects(rng, surfaces, count, split, categories)
+        layout = LAYOUTS[scene_kind](rng)
+        objects = _place_objects(rng, layout.surfaces, count, split, categories)
         if len(objects) < count:
             continue
-        cameras = sample_cameras(rng, num_views, np.array(centre), camera_bounds)
-        scene = SceneSpec(scene_kind, seed, boxes, surfaces, objects, cameras, robot_base, False, centre)
+        centre = layout.workspace_center
+        cameras = sample_cameras(rng, num_views, np.array(centre), camera_bounds or layout.camera_bounds)
+        scene = SceneSpec(scene_kind, seed, layout.boxes, layout.surfaces, objects, cameras, layout.robot_base, False, centre)
         report = settle(scene)
         if report.ok and np.all(report.displacement < 0.05):
             return report.scene, report
