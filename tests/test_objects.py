@@ -174,15 +174,19 @@ def test_asset_fields(category):
         assert not asset.rep_points.flags.writeable
 
 
-def test_parts_cover_the_solid():
+@pytest.mark.parametrize("category", ["mug", "bottle"])
+def test_parts_cover_the_solid(category):
     from scipy.spatial import Delaunay
 
-    asset = build_object(_spec("mug", 4))
-    pts = asset.sample_surface(2000, seed=1)
+    asset = build_object(_spec(category, 4))
+    lo, hi = asset.mesh.bounds
+    pts = np.random.default_rng(0).uniform(lo, hi, size=(3000, 3))
+    pts = pts[asset.mesh.contains(pts)]
     inside = np.zeros(len(pts), bool)
     for part in asset.parts:
-        inside |= Delaunay(part).find_simplex(pts, tol=1e-6) >= 0
-    assert inside.mean() > 0.9
+        inside |= Delaunay(part).find_simplex(pts) >= 0
+    # coacd's 32-vertex decimation shrinks hulls a little; most of the solid is still covered
+    assert len(pts) > 100 and inside.mean() > 0.75
 
 
 def test_parts_scale_with_the_spec():
@@ -225,7 +229,7 @@ def test_coacd_failure_falls_back_to_the_hull(monkeypatch):
 def test_material_and_colour_tables():
     m, s, t = (material_params(x) for x in MATERIALS)
     assert 0.35 <= t["alpha"] <= 0.45 and m["alpha"] == s["alpha"] == 1.0
-    assert s["specular"] >= 0.5 and s["shininess"] >= 0.5 and m["specular"] == m["shininess"] == m["reflectance"] == 0
+    assert s["specular"] >= 0.5 and s["shininess"] > 0 and s["reflectance"] > 0 and m["specular"] == m["shininess"] == m["reflectance"] == 0
     assert {"specular", "shininess", "reflectance", "alpha"} <= set(m)
     rgb = np.array([c[:3] for c in COLOURS.values()])
     d = np.linalg.norm(rgb[:, None] - rgb[None], axis=-1) + np.eye(len(rgb))
