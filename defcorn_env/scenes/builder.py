@@ -79,8 +79,8 @@ def _add_object(spec: mujoco.MjSpec, index: int, asset: ObjectAsset, pos, quat) 
 def _add_world(spec: mujoco.MjSpec, scene: SceneSpec, render_size: tuple[int, int]) -> None:
     spec.option.timestep = TIMESTEP
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.visual.global_.offheight = max(render_size[0], 480)
-    spec.visual.global_.offwidth = max(render_size[1], 640)
+    spec.visual.global_.offheight = max(render_size[0], 240)  # also fits the 240x320 rgb_array view
+    spec.visual.global_.offwidth = max(render_size[1], 320)
     spec.visual.headlight.ambient = (0.35, 0.35, 0.35)
     spec.visual.headlight.diffuse = (0.4, 0.4, 0.4)
     spec.visual.headlight.specular = (0.5, 0.5, 0.5)  # a highlight facing each camera tells shiny from matte

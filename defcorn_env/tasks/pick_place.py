@@ -27,6 +27,7 @@ from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_su
 FORWARD = np.array([1.0, 0.0])  # the robot base faces world +x
 COMMAND_CHARSET = string.ascii_letters + string.digits + " .,'-!?"
 MAX_COMMAND_LENGTH = 256
+PLACE_HEADROOM = 0.06  # m of free height a carried object needs above itself on a shelf board
 
 
 @dataclass(frozen=True)
@@ -117,13 +118,13 @@ class PickPlaceEnv(gym.Env):
         else:
             scene, _ = sample_scene(scene_seed, cfg.scene_kind, cfg.num_objects, cfg.num_views, cfg.split)
         self._load(scene)
+        self._start = object_placements(self._built, self.data)
         self.command = sample_command(
             self._built.assets,
             np.random.default_rng([scene.seed, 1]),
             self._feasible,
             template=options.get("template", cfg.template),
         )
-        self._start = object_placements(self._built, self.data)
         self._actions_taken = 0
         return self._observation(), self._info(success=False)
 
@@ -177,11 +178,14 @@ class PickPlaceEnv(gym.Env):
         self._cameras = list(self._built.camera_names) + ([robot.HAND_CAMERA] if cfg.hand_camera else [])
 
     def _feasible(self, target: int, goal: int) -> tuple[str, ...]:
-        placements = object_placements(self._built, self.data)
+        """Relations the target can be brought into with the goal, on the goal's support."""
         surface = self.scene.surfaces[self.scene.objects[goal].surface]
-        if self.scene.objects[target].surface != self.scene.objects[goal].surface and len(self.scene.surfaces) > 1:
-            return ()
-        return feasible_relations(placements[target], placements[goal], np.array(surface.min_xy), np.array(surface.max_xy), FORWARD)
+        target_height = self._start[target].aabb_max[2] - self._start[target].aabb_min[2]
+        if target_height + PLACE_HEADROOM > surface.clearance:
+            return ()  # the target does not fit under the board above the goal
+        return feasible_relations(
+            self._start[target], self._start[goal], np.array(surface.min_xy), np.array(surface.max_xy), FORWARD
+        )
 
     def _validate(self, action) -> tuple[np.ndarray, bool]:
         if not isinstance(action, dict) or set(action) != {"path", "gripper"}:
