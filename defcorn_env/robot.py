@@ -28,9 +28,9 @@ EE_SITE = "end_effector"
 HAND_CAMERA = "hand_camera"
 FINGER_OPEN = 0.04
 """Finger joint position (m) of a fully open gripper; 0 is closed."""
-HOME_QPOS = np.array([0.0, -1.2, 0.0, -2.8, 0.0, 1.6, 0.785], dtype=np.float64)
-"""A tucked arm configuration (hand 0.33 m ahead, 0.68 m above the base, pointing down) clear of
-tables and shelves."""
+HOME_QPOS = np.array([0.0, -0.689, 0.0, -1.996, 0.0, -0.263, 0.786], dtype=np.float64)
+"""A tucked arm configuration clear of tables and shelves: gripper pointing straight down,
+end-effector 0.30 m ahead of and 0.60 m above the base (found with mink, see tests/test_robot.py)."""
 
 
 class RobotModelNotFoundError(DefcornEnvError, FileNotFoundError):

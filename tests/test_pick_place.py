@@ -28,11 +28,14 @@ class ArmIK:
         self.config = mink.Configuration(self.model)
 
     def solve(self, position, q_start):
-        self.config.update(np.concatenate([q_start, [robot.FINGER_OPEN] * 2]))
+        q = np.concatenate([q_start, [robot.FINGER_OPEN] * 2])
+        self.config.update(q)
         task = mink.FrameTask(robot.EE_SITE, "site", position_cost=1.0, orientation_cost=1.0)
         task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(DOWN), position))
+        posture = mink.PostureTask(self.model, cost=1e-2)  # stay near the start: short, natural paths
+        posture.set_target(q)
         for _ in range(300):
-            velocity = mink.solve_ik(self.config, [task], 0.05, "daqp", limits=[mink.ConfigurationLimit(self.model)])
+            velocity = mink.solve_ik(self.config, [task, posture], 0.05, "daqp", limits=[mink.ConfigurationLimit(self.model)])
             self.config.integrate_inplace(velocity, 0.05)
             if np.linalg.norm(task.compute_error(self.config)) < 1e-3:
                 return self.config.q[:7].copy()

@@ -1,0 +1,21 @@
+"""The README's main command (until the agent lands): the contact-sheet example."""
+import defcorn_env  # noqa: F401
+
+import importlib.util
+import json
+from pathlib import Path
+
+from PIL import Image
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "contact_sheet.py"
+
+
+def test_contact_sheet_example_writes_picture_and_scene_specs(tmp_path):
+    spec = importlib.util.spec_from_file_location("contact_sheet_example", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = module.main(["--scenes", "2", "--views", "2", "--size", "48", "64", "--out", str(tmp_path / "sheet.png")])
+    with Image.open(out) as im:
+        assert im.width > 300
+    scenes = json.loads(out.with_suffix(".json").read_text())
+    assert [s["kind"] for s in scenes] == ["table", "shelf"]
