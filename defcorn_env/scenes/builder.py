@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 
 from defcorn_env import robot
+from defcorn_env.conventions import quat_to_matrix
 from defcorn_env.objects import ObjectAsset, build_object, material_params
 from defcorn_env.scenes.spec import SceneSpec
 
@@ -36,6 +37,16 @@ class SceneModel:
         """World positions (K, 3) and quaternions (K, 4) of the object frames."""
         qpos = data.qpos[self.object_qpos[:, None] + np.arange(7)]
         return qpos[:, :3].copy(), qpos[:, 3:7].copy()
+
+    def world_vertices(self, data: mujoco.MjData) -> list[np.ndarray]:
+        """Each object's mesh vertices (Nk, 3) in the world frame."""
+        positions, quats = self.object_poses(data)
+        return [a.mesh.vertices @ quat_to_matrix(q).T + p for a, p, q in zip(self.assets, positions, quats)]
+
+    def world_centroids(self, data: mujoco.MjData) -> np.ndarray:
+        """(K, 3) volumetric centroids c in the world frame."""
+        positions, quats = self.object_poses(data)
+        return np.array([quat_to_matrix(q) @ a.centroid + p for a, p, q in zip(self.assets, positions, quats)]).reshape(-1, 3)
 
 
 def _add_object(spec: mujoco.MjSpec, index: int, asset: ObjectAsset, pos, quat) -> None:

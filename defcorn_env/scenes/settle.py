@@ -6,7 +6,6 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from defcorn_env.conventions import quat_to_matrix
 from defcorn_env.scenes.builder import build_scene
 from defcorn_env.scenes.spec import PlacedObject, SceneSpec
 
@@ -73,9 +72,7 @@ def settle(scene: SceneSpec, seconds: float = 1.0, max_seconds: float = 3.0) -> 
     mujoco.mj_forward(model, data)
     pos, quat = built.object_poses(data)
     surface_heights = np.array([scene.surfaces[p.surface].height for p in scene.objects])
-    bottoms = np.array([
-        (asset.mesh.vertices @ quat_to_matrix(q).T + p)[:, 2].min() for asset, p, q in zip(built.assets, pos, quat)
-    ]) if len(pos) else np.zeros(0)
+    bottoms = np.array([verts[:, 2].min() for verts in built.world_vertices(data)])
     settled = scene.with_objects(
         tuple(
             PlacedObject(o.object, tuple(map(float, p)), tuple(map(float, q / np.linalg.norm(q))), o.surface)

@@ -17,9 +17,8 @@ from gymnasium import spaces
 
 from defcorn_env import conventions as C
 from defcorn_env import robot
-from defcorn_env.conventions import quat_to_matrix
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
-from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, SceneRenderer
+from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, RenderedViews, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.commands import Command, sample_command
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
@@ -63,13 +62,10 @@ def default_config() -> PickPlaceConfig:
 
 def object_placements(built: SceneModel, data: mujoco.MjData) -> list[Placement]:
     """World AABB and centroid of every object at the current ``data``."""
-    positions, quats = built.object_poses(data)
-    out = []
-    for asset, pos, quat in zip(built.assets, positions, quats):
-        rot = quat_to_matrix(quat)
-        verts = asset.mesh.vertices @ rot.T + pos
-        out.append(Placement(verts.min(0), verts.max(0), rot @ asset.centroid + pos, asset.category))
-    return out
+    return [
+        Placement(verts.min(0), verts.max(0), centroid, asset.category)
+        for asset, verts, centroid in zip(built.assets, built.world_vertices(data), built.world_centroids(data))
+    ]
 
 
 class PickPlaceEnv(gym.Env):
@@ -126,7 +122,7 @@ class PickPlaceEnv(gym.Env):
             template=options.get("template", cfg.template),
         )
         self._actions_taken = 0
-        return self._observation(), self._info(success=False)
+        return self._observe(success=False)
 
     def step(self, action):
         if self._built is None:
@@ -138,7 +134,8 @@ class PickPlaceEnv(gym.Env):
         success = self.success()
         terminated = success
         truncated = not success and self._actions_taken >= self.config.max_actions
-        return self._observation(), float(success), terminated, truncated, self._info(success)
+        obs, info = self._observe(success)
+        return obs, float(success), terminated, truncated, info
 
     def success(self) -> bool:
         """Whether the command holds now, on the true object poses."""
@@ -235,8 +232,12 @@ class PickPlaceEnv(gym.Env):
     def _qpos(self) -> np.ndarray:
         return np.concatenate([self.data.qpos[self._built.arm_qpos], self.data.qpos[self._built.finger_qpos]]).astype(np.float32)
 
-    def _observation(self) -> dict:
-        views = self._renderer.render(self.data, self._cameras)
+    def _observe(self, success: bool) -> tuple[dict, dict]:
+        """The observation and the ground-truth info, from one render of every camera."""
+        views = self._renderer.render(self.data, self._cameras, depth=True, masks=True)
+        return self._observation(views), self._info(views, success)
+
+    def _observation(self, views: RenderedViews) -> dict:
         return {
             C.OBS_IMAGES: views.rgb,
             C.OBS_INTRINSICS: views.intrinsics,
@@ -245,8 +246,7 @@ class PickPlaceEnv(gym.Env):
             C.OBS_QPOS: self._qpos(),
         }
 
-    def _info(self, success: bool) -> dict:
-        views = self._renderer.render(self.data, self._cameras, depth=True, masks=True)
+    def _info(self, views: RenderedViews, success: bool) -> dict:
         positions, quats = self._built.object_poses(self.data)
         assets = self._built.assets
         return {
