@@ -1,0 +1,79 @@
+"""Checkpoints in a safe format: a folder with flax msgpack bytes, the config as JSON, and a hash.
+
+    ckpt/
+      state.msgpack   flax.serialization.to_bytes(pytree)  (no pickle: loading runs no code)
+      meta.json       {"config": {...}, "step": int, "sha256": hex digest of state.msgpack, ...}
+
+`save` writes both files under temporary names and renames them, so a run killed while saving
+leaves the previous checkpoint readable.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from flax import serialization
+
+STATE_NAME, META_NAME = "state.msgpack", "meta.json"
+
+
+class CheckpointError(Exception):
+    """A checkpoint is missing, incomplete or corrupted, or does not fit the model asked for."""
+
+
+def save(folder: str | Path, target: Any, config: dict[str, Any], step: int, **extra: Any) -> Path:
+    """Write `target` (any pytree of arrays) with its `config` (JSON-able) and `step` to `folder`."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    data = serialization.to_bytes(target)
+    meta = {"config": config, "step": int(step), "sha256": hashlib.sha256(data).hexdigest(), **extra}
+    for name, payload in ((STATE_NAME, data), (META_NAME, json.dumps(meta, indent=2).encode())):
+        tmp = folder / f".{name}.tmp"
+        tmp.write_bytes(payload)
+        os.replace(tmp, folder / name)
+    return folder
+
+
+def load_meta(folder: str | Path) -> dict[str, Any]:
+    """The meta.json of a checkpoint folder (config, step, hash, and whatever `save` was given)."""
+    path = Path(folder) / META_NAME
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {folder} ({META_NAME} missing)")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise CheckpointError(f"corrupted checkpoint metadata {path}: {exc}") from exc
+
+
+def restore(folder: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
+    """Read a checkpoint into the structure of `template`; returns (restored pytree, meta).
+
+    Raises CheckpointError if a file is missing, the bytes fail their hash, or the stored arrays
+    do not fit `template` (another model size or config).
+    """
+    folder = Path(folder)
+    meta = load_meta(folder)
+    path = folder / STATE_NAME
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {folder} has no {STATE_NAME}")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
+        raise CheckpointError(f"checkpoint {path} is corrupted (sha256 does not match {META_NAME})")
+    try:
+        restored = serialization.from_bytes(template, data)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {folder} does not fit this model: {exc}") from exc
+    _check_shapes(template, restored, folder)
+    return restored, meta
+
+
+def _check_shapes(template: Any, restored: Any, folder: Path) -> None:
+    import jax
+
+    for (path, want), got in zip(jax.tree_util.tree_leaves_with_path(template), jax.tree.leaves(restored)):
+        if getattr(want, "shape", None) != getattr(got, "shape", None):
+            raise CheckpointError(f"checkpoint {folder} does not fit this model: "
+                                  f"{jax.tree_util.keystr(path)} has shape {got.shape}, expected {want.shape}")
