@@ -20,11 +20,37 @@ class RenderedViews:
     masks: np.ndarray | None = None  # (V, H, W) int32, 0 background, k = object k
 
 
+class _BorrowedContextRenderer(mujoco.Renderer):
+    """A ``mujoco.Renderer`` that draws in a GL context it is lent (and does not free). Same drawing and
+    read-back code as ``mujoco.Renderer``; its __init__ minus the GLContext (mujoco 3.x-4.x attributes)."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, gl_context) -> None:
+        self._gl_context, self._mjr_context = None, None
+        self._width, self._height, self._model = width, height, model
+        self._scene = mujoco.MjvScene(model=model, maxgeom=model.ngeom + 100)  # Renderer's 10,000: +5 ms
+        self._scene_option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        gl_context.make_current()
+        self._gl_context = gl_context
+        self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr_context)
+        self._mjr_context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._depth_rendering = self._segmentation_rendering = False
+
+    def close(self) -> None:
+        if self._mjr_context is not None:
+            self._gl_context.make_current()
+            self._mjr_context.free()
+        self._mjr_context = self._gl_context = None
+
+
 class SceneRenderer:
     """Renders named cameras of ``model``; ``geom_instance`` (ngeom,) maps geom ids to instance ids.
 
     Shadows and reflections are off by default: they are most of the CPU render cost and the
     estimator does not need them (specular highlights still tell shiny from matte).
+    ``gl_context``: draw in this (borrowed, not freed) GL context instead of creating one; a process
+    rendering many scenes keeps one context and pays only for the MjrContext of each model.
     """
 
     def __init__(
@@ -35,6 +61,7 @@ class SceneRenderer:
         geom_instance: np.ndarray | None = None,
         shadows: bool = False,
         reflections: bool = False,
+        gl_context: "mujoco.GLContext | None" = None,
     ):
         if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
             raise ValueError(
@@ -44,7 +71,8 @@ class SceneRenderer:
         self.model = model
         self.height, self.width = height, width
         try:
-            self._renderer = mujoco.Renderer(model, height, width)
+            self._renderer = (mujoco.Renderer(model, height, width) if gl_context is None
+                              else _BorrowedContextRenderer(model, height, width, gl_context))
         except mujoco.FatalError as err:
             raise RuntimeError(
                 "MuJoCo found no OpenGL context. Offscreen rendering needs MUJOCO_GL=egl (or osmesa) "
@@ -87,7 +115,7 @@ class SceneRenderer:
             seg = self._render_all(data, cameras)
             self._renderer.disable_segmentation_rendering()
             ids, types = seg[..., 0], seg[..., 1]
-            is_geom = (types == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
+            is_geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)  # an int: comparing with the enum is 3000x slower
             instance_masks = np.where(is_geom, self._geom_instance[np.clip(ids, 0, None)], 0).astype(np.int32)
         intrinsics, extrinsics = self.camera_parameters(data, cameras)
         return RenderedViews(rgb, intrinsics, extrinsics, depth_maps, instance_masks)

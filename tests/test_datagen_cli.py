@@ -1,0 +1,69 @@
+"""`defcorn-datagen`: a killed generator resumes without losing or duplicating shards; reports."""
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from defcorn_env.datagen import cli
+from defcorn_env.datagen.scenes import default_scene_config, generate_scene_shard
+from defcorn_env.datagen.storage import DatasetError, load_manifest, missing_shards, read_shard, shard_path
+
+SCENE_ARGS = ["scenes", "--shards", "3", "--shard-size", "2", "--seed", "5", "--image-size", "32x48", "--no-progress"]
+
+
+def test_killed_scene_generator_resumes_to_the_uninterrupted_result(tmp_path):
+    out = tmp_path / "scenes"
+    proc = subprocess.Popen([sys.executable, "-m", "defcorn_env.datagen.cli", *SCENE_ARGS, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not shard_path(out, 0).exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    manifest = load_manifest(out)
+    left = missing_shards(out, manifest)
+    assert 0 not in left and left, "the kill should land after the first shard and before the last"
+
+    assert cli.main([*SCENE_ARGS, "--out", str(out)]) == 0
+    assert missing_shards(out, manifest) == [] and not list(out.glob(".*.tmp"))
+    config = dataclasses.replace(default_scene_config(), image_size=(32, 48))
+    for i in range(3):
+        expected = generate_scene_shard(config, 5, i, 2)
+        got = read_shard(shard_path(out, i))
+        assert set(got) == set(expected)
+        for key in expected:
+            np.testing.assert_array_equal(got[key], expected[key], err_msg=f"shard {i} key {key}")
+
+
+def test_pairs_cli_writes_a_dataset_and_reports_its_balance(tmp_path, capsys):
+    out = tmp_path / "pairs"
+    args = ["pairs", "--out", str(out), "--shards", "2", "--shard-size", "8", "--batch-size", "8",
+            "--shapes-per-category", "1", "--no-progress"]
+    assert cli.main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["items"] == 16 and summary["this_run"]["written"] == 2
+    assert 0.0 < summary["balance"]["occupancy"] < 1.0 and summary["balance"]["near_contact_fraction"] == 0.5
+    assert cli.main(args) == 0 and json.loads(capsys.readouterr().out)["this_run"]["written"] == 0
+    with pytest.raises(SystemExit):
+        cli.main(["pairs", "--out", str(out), "--shards", "2", "--shard-size", "6", "--batch-size", "4"])
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path):
+    args = ["scenes", "--out", str(tmp_path / "scenes"), "--shards", "1", "--shard-size", "1", "--image-size",
+            "32x48", "--no-progress"]
+    assert cli.main(args) == 0
+    with pytest.raises(DatasetError, match="another dataset"):
+        cli.main([*args, "--seed", "9"])
+
+
+def test_bad_arguments_are_clear_errors(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["scenes", "--out", "x", "--shards", "1", "--image-size", "64by112"])
+    assert "image size must look like 64x112" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["pairs", "--out", "x", "--shards", "0"])
