@@ -73,23 +73,33 @@ class ObjectAsset:
         return pts
 
 
+@functools.lru_cache(maxsize=1024)
+def _unit_geometry(category: str, shape_id: int, split: str, mesh_path: str | None,
+                   cache_dir: Path | None) -> tuple[trimesh.Trimesh, list[np.ndarray], np.ndarray, np.ndarray]:
+    """Mesh, convex parts, centroid and representative points of a shape at scale 1 (memoised)."""
+    mesh = load_user_mesh(Path(mesh_path)) if split == "user" else canonical_mesh(category, shape_id, split)
+    parts = convex_parts(mesh, cache_dir)
+    return mesh, parts, np.asarray(mesh.center_mass, np.float32), representative_points(parts)
+
+
 @functools.lru_cache(maxsize=512)
 def build_object(spec: ObjectSpec, cache_dir: Path | None = None) -> ObjectAsset:
     """Realise ``spec`` (deterministic; memoised per process). ``cache_dir`` overrides the
-    writable decomposition cache (default ``paths.cache_dir("coacd")``)."""
-    if spec.split == "user":
-        canonical = load_user_mesh(Path(spec.mesh_path))
-    else:
-        canonical = canonical_mesh(spec.category, spec.shape_id, spec.split)
-    parts = [p * np.float32(spec.scale) for p in convex_parts(canonical, cache_dir)]
+    writable decomposition cache (default ``paths.cache_dir("coacd")``).
+
+    Scaling is uniform, so centroids and representative points scale with the mesh: only the
+    unit-scale geometry of each shape is computed (once per process)."""
+    canonical, unit_parts, centroid, rep_points = _unit_geometry(
+        spec.category, spec.shape_id, spec.split, spec.mesh_path, cache_dir)
+    scale = np.float32(spec.scale)
     mesh = canonical.copy()
     mesh.apply_scale(spec.scale)
     return ObjectAsset(
         spec=spec,
         mesh=mesh,
-        parts=[_frozen(p) for p in parts],
-        centroid=_frozen(np.asarray(mesh.center_mass, dtype=np.float32)),
-        rep_points=_frozen(representative_points(parts)),
+        parts=[_frozen(p * scale) for p in unit_parts],
+        centroid=_frozen(centroid * scale),
+        rep_points=_frozen(rep_points * scale),
         rgba=_frozen(object_rgba(spec.colour, spec.material)),
     )
 
