@@ -34,9 +34,10 @@ def _timed(fn):
     return out, time.perf_counter() - start
 
 
-def bench_pairs(out: Path, minutes: float, batch: int, baseline_pairs: int) -> dict:
+def bench_pairs(out: Path, minutes: float, batch: int, baseline_pairs: int, object_chunk: int, query_chunk: int) -> dict:
     pool, pool_s = _timed(lambda: build_shape_pool("train"))
-    arrays, config = pool.arrays(), default_pair_config(batch_size=batch)
+    arrays = pool.arrays()
+    config = default_pair_config(batch_size=batch, object_chunk=object_chunk, query_chunk=query_chunk)
     _, compile_s = _timed(lambda: jax.block_until_ready(make_pair_batch(jax.random.PRNGKey(0), arrays, config)))
     shard_size = 4 * batch
     manifest = Manifest("pairs", 0, 10_000, shard_size, {"split": "train", **dataclasses.asdict(config)})
@@ -75,6 +76,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--minutes", type=float, default=1.0, help="per dataset kind")
     parser.add_argument("--pair-batch", type=int, default=64)
+    parser.add_argument("--object-chunk", type=int, default=32, help="objects labelled at once (GPU: 256)")
+    parser.add_argument("--query-chunk", type=int, default=64, help="queries per mesh-test chunk (GPU: 128)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--baseline-pairs", type=int, default=16)
     parser.add_argument("--baseline-scenes", type=int, default=4)
@@ -85,12 +88,15 @@ def main(argv: list[str] | None = None) -> dict:
         shutil.rmtree(args.out / kind, ignore_errors=True)  # measure a fresh run, not a resume
     device = jax.devices()[0]
     results = {"device": f"{device.platform}:{device.device_kind}", "cpus": os.cpu_count()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    save = lambda: (args.out / "results.json").write_text(json.dumps(results, indent=2))  # noqa: E731
     if args.skip != "pairs":
-        results["pairs"] = bench_pairs(args.out, args.minutes, args.pair_batch, args.baseline_pairs)
+        results["pairs"] = bench_pairs(args.out, args.minutes, args.pair_batch, args.baseline_pairs,
+                                       args.object_chunk, args.query_chunk)
+        save()
     if args.skip != "scenes":
         results["scenes"] = bench_scenes(args.out, args.minutes, args.workers, args.baseline_scenes)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+        save()
     print(f"\ndevice {results['device']}, {results['cpus']} CPUs")
     if "pairs" in results:
         p = results["pairs"]

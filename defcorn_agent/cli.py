@@ -1,0 +1,84 @@
+"""`defcorn-train` and `defcorn-eval`: train and evaluate the agent's learned components.
+
+    defcorn-train oricorn --workdir runs/oricorn --minutes 8       # resumes from runs/oricorn/checkpoint
+    defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
+    defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+
+def _train_parser(sub) -> None:
+    p = sub.add_parser("oricorn", help="pre-train oriCORN on generated object pairs")
+    p.add_argument("--workdir", type=Path, required=True, help="checkpoint + metrics.jsonl (resumed if present)")
+    p.add_argument("--minutes", type=float, default=10.0, help="wall-time budget of this run")
+    p.add_argument("--steps", type=int, default=None, help="stop at this total step count")
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
+    p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
+    p.add_argument("--eval-every", type=int, default=1000)
+    p.add_argument("--eval-pairs", type=int, default=1024)
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _eval_parser(sub) -> None:
+    p = sub.add_parser("oricorn", help="accuracy of oriCORN's decoders on held-out (test split) pairs")
+    p.add_argument("--weights", type=Path, default=None, help="weights folder (default: the shipped ones)")
+    p.add_argument("--pairs", type=int, default=2048)
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--shapes-per-category", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="defcorn-train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    _train_parser(parser.add_subparsers(dest="component", required=True))
+    args = parser.parse_args(argv)
+    from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
+    from defcorn_agent.oricorn.weights import export_weights
+
+    if args.export:
+        print(f"exported {export_weights(args.workdir / 'checkpoint', args.export)}")
+        return 0
+    config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
+                            eval_every=args.eval_every, eval_pairs=args.eval_pairs,
+                            shapes_per_category=args.shapes_per_category)
+    summary = pretrain(args.workdir, args.minutes, args.steps, config, data=args.data, progress=not args.no_progress)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="defcorn-eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    _eval_parser(parser.add_subparsers(dest="component", required=True))
+    args = parser.parse_args(argv)
+    from defcorn_agent.oricorn.pretrain import OFFICIAL_REFERENCE, TARGETS, PretrainConfig, evaluate, held_out_pairs
+    from defcorn_agent.oricorn.weights import load_weights
+
+    params, model_config, meta = load_weights(args.weights)
+    config = PretrainConfig(shapes_per_category=args.shapes_per_category)
+    metrics = evaluate(params, model_config, held_out_pairs(config, args.pairs, split=args.split))
+    result = {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
+              "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},
+              "depth_mae_m": metrics["depth_mae"], "official_reference": OFFICIAL_REFERENCE, "targets": TARGETS,
+              "model": dataclasses.asdict(model_config)}
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(train_main())

@@ -1,0 +1,158 @@
+"""Resumable oriCORN pre-training on pairs generated on the fly, and its held-out evaluation.
+
+Training pairs come from the TRAIN split of the object library (plus Panda links, gripper and
+boards), drawn fresh each step by the jitted generator of ``defcorn_env.datagen.pairs`` (or read
+from a shard folder written by ``defcorn-datagen pairs``). Evaluation uses a fixed set of pairs
+from the TEST split: shapes the model never saw.
+
+A work folder holds ``checkpoint/`` (``defcorn_agent.checkpoint``) and ``metrics.jsonl``; calling
+``pretrain`` again on it resumes from the checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from defcorn_agent.checkpoint import CheckpointError, restore, save
+from defcorn_agent.oricorn.config import OricornConfig, default_config
+from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
+
+#: Accuracies of the official oriCORN after about a week on one RTX 3090, and this project's targets.
+OFFICIAL_REFERENCE = {"occ_acc": 0.845, "col_acc": 0.905, "ray_acc": 0.965}
+TARGETS = {"occ_acc": 0.92, "col_acc": 0.95, "ray_acc": 0.97}
+EVAL_SEED = 1_000_003  # the held-out pairs never share a key with training batches
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """How to train (the model itself is an ``OricornConfig``).
+
+    shapes_per_category: cap on library shapes per category in the pools (None: the whole split).
+    pair_overrides: ``PairConfig`` fields to change (e.g. {"num_occ_queries": 128}).
+    checkpoint_minutes: wall time between checkpoints (one is always written at the end).
+    """
+
+    batch_size: int = 128
+    seed: int = 0
+    log_every: int = 50
+    eval_every: int = 1000
+    eval_pairs: int = 1024
+    shapes_per_category: int | None = None
+    checkpoint_minutes: float = 5.0
+    pair_overrides: tuple[tuple[str, object], ...] = ()
+
+
+def _pair_config(config: PretrainConfig, batch_size: int):
+    from defcorn_env.datagen.pairs import default_pair_config
+
+    return default_pair_config(batch_size=batch_size, **dict(config.pair_overrides))
+
+
+def _pool(split: str, config: PretrainConfig):
+    from defcorn_env.datagen.pool import build_shape_pool
+
+    return build_shape_pool(split=split, max_library_shapes_per_category=config.shapes_per_category)
+
+
+def online_batches(config: PretrainConfig, start_step: int, split: str = "train") -> Iterator[dict]:
+    """Fresh generated batches; step i uses fold_in(PRNGKey(seed), i), so a resumed run continues the stream."""
+    from defcorn_env.datagen.pairs import make_pair_batch
+
+    arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, config.batch_size)
+    key, step = jax.random.PRNGKey(config.seed), start_step
+    while True:
+        yield make_pair_batch(jax.random.fold_in(key, step), arrays, pair_config)
+        step += 1
+
+
+def shard_batches(folder: str | Path, config: PretrainConfig, start_step: int) -> Iterator[dict]:
+    """Batches streamed from a ``defcorn-datagen pairs`` folder, cycling with a new order each epoch."""
+    from defcorn_env.datagen import ShardLoader
+
+    return iter(ShardLoader(folder, config.batch_size, seed=config.seed + start_step, repeat=True))
+
+
+def held_out_pairs(config: PretrainConfig, num_pairs: int, split: str = "test", batch_size: int = 128) -> list[dict]:
+    """A fixed, seeded list of labelled pair batches from ``split`` (the same on every call)."""
+    from defcorn_env.datagen.pairs import make_pair_batch
+
+    arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, batch_size)
+    key = jax.random.PRNGKey(EVAL_SEED)
+    return [make_pair_batch(jax.random.fold_in(key, i), arrays, pair_config)
+            for i in range(max(1, num_pairs // batch_size))]
+
+
+def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[str, float]:
+    """Mean metrics of ``eval_step`` over equally sized batches."""
+    rows = [jax.device_get(eval_step(params, b, model_config)) for b in batches]
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def restore_or_create(folder: Path, model_config: OricornConfig, seed: int) -> tuple[TrainState, int]:
+    """The checkpointed train state in ``folder`` (and its step), or a fresh one at step 0."""
+    state = create_train_state(jax.random.PRNGKey(seed), model_config)
+    if not (folder / "meta.json").exists():
+        return state, 0
+    restored, meta = restore(folder, state)
+    if meta["config"]["model"] != dataclasses.asdict(model_config):
+        raise CheckpointError(f"checkpoint {folder} was trained with another model config: {meta['config']['model']}")
+    return restored, int(meta["step"])
+
+
+def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
+             config: PretrainConfig = PretrainConfig(), model_config: OricornConfig | None = None,
+             data: str | Path | None = None, progress: bool = True) -> dict:
+    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint.
+
+    Returns a summary: steps, pairs/s, the last training metrics and the held-out evaluation.
+    """
+    from tqdm import tqdm
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    ckpt = workdir / "checkpoint"
+    model_config = model_config or default_config()
+    state, step = restore_or_create(ckpt, model_config, config.seed)
+    meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
+    batches = shard_batches(data, config, step) if data else online_batches(config, step)
+    eval_set = held_out_pairs(config, config.eval_pairs)
+    log = (workdir / "metrics.jsonl").open("a")
+
+    def record(kind: str, values: dict) -> None:
+        log.write(json.dumps({"kind": kind, "step": step, "time": time.time(), **values}) + "\n")
+        log.flush()
+
+    start = last_ckpt = time.perf_counter()
+    first_step, train_metrics, evaluation = step, {}, {}
+    bar = tqdm(desc="oriCORN pre-training", unit="step", initial=step, total=max_steps, disable=not progress)
+    while (max_steps is None or step < max_steps) and time.perf_counter() - start < 60 * minutes:
+        state, metrics = train_step(state, next(batches))
+        step += 1
+        bar.update(1)
+        if step % config.log_every == 0:
+            train_metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            rate = (step - first_step) * config.batch_size / (time.perf_counter() - start)
+            record("train", {**train_metrics, "pairs_per_s": rate})
+            bar.set_postfix(loss=f"{train_metrics['loss']:.3f}", occ=f"{train_metrics['occ_acc']:.3f}",
+                            col=f"{train_metrics['col_acc']:.3f}")
+        if step % config.eval_every == 0:
+            evaluation = evaluate(state.params, model_config, eval_set)
+            record("eval", evaluation)
+        if time.perf_counter() - last_ckpt > 60 * config.checkpoint_minutes:
+            save(ckpt, state, meta_config, step)
+            last_ckpt = time.perf_counter()
+    bar.close()
+    seconds = time.perf_counter() - start
+    evaluation = evaluate(state.params, model_config, eval_set)
+    record("eval", evaluation)
+    save(ckpt, state, meta_config, step, eval=evaluation)
+    log.close()
+    return {"step": step, "steps_this_run": step - first_step, "seconds": seconds,
+            "pairs_per_s": (step - first_step) * config.batch_size / max(seconds, 1e-9),
+            "train": train_metrics, "eval_test_split": evaluation}

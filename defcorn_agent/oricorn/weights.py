@@ -1,0 +1,49 @@
+"""oriCORN weights: export the parameters of a training checkpoint, and load shipped weights.
+
+A weights folder (``assets/oricorn`` ships one) is a ``defcorn_agent.checkpoint`` folder holding
+only the ``params`` tree, with the model config and the training record in ``meta.json`` and a
+``MODEL_CARD.md`` that says how the weights were made.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+
+from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
+from defcorn_agent.oricorn.config import OricornConfig
+from defcorn_agent.oricorn.model import init_params
+from defcorn_env.paths import ASSETS_DIR
+
+SHIPPED_WEIGHTS = ASSETS_DIR / "oricorn"
+
+
+def _config_from_meta(meta: dict, folder: Path) -> OricornConfig:
+    try:
+        return OricornConfig(**meta["config"]["model"])
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{folder} does not record an oriCORN model config: {exc}") from exc
+
+
+def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the params of a pre-training checkpoint (a TrainState) as a weights folder."""
+    checkpoint = Path(checkpoint)
+    meta = load_meta(checkpoint)
+    config = _config_from_meta(meta, checkpoint)
+    from defcorn_agent.oricorn.losses import create_train_state
+
+    state, meta = restore(checkpoint, create_train_state(jax.random.PRNGKey(0), config))
+    extra = {k: v for k, v in meta.items() if k not in ("config", "step", "sha256")}
+    return save(out, state.params, meta["config"], meta["step"], **extra)
+
+
+def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:
+    """(params, config, meta) from a weights folder (default: the shipped ``assets/oricorn``).
+
+    Raises CheckpointError when the folder is missing, incomplete, corrupted or of another model.
+    """
+    folder = Path(folder) if folder is not None else SHIPPED_WEIGHTS
+    meta = load_meta(folder)
+    config = _config_from_meta(meta, folder)
+    params, meta = restore(folder, init_params(jax.random.PRNGKey(0), config))
+    return params, config, meta
