@@ -72,8 +72,9 @@ def restore(folder: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
 
 def _check_shapes(template: Any, restored: Any, folder: Path) -> None:
     import jax
+    import numpy as np
 
     for (path, want), got in zip(jax.tree_util.tree_leaves_with_path(template), jax.tree.leaves(restored)):
-        if getattr(want, "shape", None) != getattr(got, "shape", None):
+        if np.shape(want) != np.shape(got):
             raise CheckpointError(f"checkpoint {folder} does not fit this model: "
-                                  f"{jax.tree_util.keystr(path)} has shape {got.shape}, expected {want.shape}")
+                                  f"{jax.tree_util.keystr(path)} has shape {np.shape(got)}, expected {np.shape(want)}")

@@ -22,6 +22,7 @@ def _train_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
+    p.add_argument("--model", choices=("default", "small"), default="default", help="model size (small: CPU runs)")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
     p.add_argument("--log-every", type=int, default=50)
@@ -43,6 +44,7 @@ def train_main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     _train_parser(parser.add_subparsers(dest="component", required=True))
     args = parser.parse_args(argv)
+    from defcorn_agent.oricorn import config as model_configs
     from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
     from defcorn_agent.oricorn.weights import export_weights
 
@@ -52,7 +54,9 @@ def train_main(argv: list[str] | None = None) -> int:
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
                             shapes_per_category=args.shapes_per_category)
-    summary = pretrain(args.workdir, args.minutes, args.steps, config, data=args.data, progress=not args.no_progress)
+    model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
+    summary = pretrain(args.workdir, args.minutes, args.steps, config, model_config, data=args.data,
+                       progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -66,7 +70,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     from defcorn_agent.oricorn.weights import load_weights
 
     params, model_config, meta = load_weights(args.weights)
-    config = PretrainConfig(shapes_per_category=args.shapes_per_category)
+    trained_with = meta["config"].get("pretrain", {})  # held-out pairs drawn as the training pairs were
+    config = PretrainConfig(shapes_per_category=args.shapes_per_category,
+                            pair_overrides=tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ())))
     metrics = evaluate(params, model_config, held_out_pairs(config, args.pairs, split=args.split))
     result = {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
               "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},

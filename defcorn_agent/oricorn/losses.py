@@ -79,7 +79,8 @@ def create_train_state(rng: jax.Array, config: OricornConfig | None = None) -> T
     """Fresh parameters with Adam (``config.learning_rate``) after global-norm clipping."""
     config = config or default_config()
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.learning_rate))
-    return TrainState.create(apply_fn=None, params=init_params(rng, config), tx=tx, config=config)
+    state = TrainState.create(apply_fn=None, params=init_params(rng, config), tx=tx, config=config)
+    return state.replace(step=jnp.zeros((), jnp.int32))  # a strong int32, as a restored checkpoint has: one compile
 
 
 @jax.jit

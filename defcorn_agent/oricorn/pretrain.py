@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from defcorn_agent.checkpoint import CheckpointError, restore, save
+from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
 
@@ -33,6 +33,7 @@ EVAL_SEED = 1_000_003  # the held-out pairs never share a key with training batc
 class PretrainConfig:
     """How to train (the model itself is an ``OricornConfig``).
 
+    eval_split: the library split of the held-out pairs ("test": shapes never trained on).
     shapes_per_category: cap on library shapes per category in the pools (None: the whole split).
     pair_overrides: ``PairConfig`` fields to change (e.g. {"num_occ_queries": 128}).
     checkpoint_minutes: wall time between checkpoints (one is always written at the end).
@@ -43,6 +44,7 @@ class PretrainConfig:
     log_every: int = 50
     eval_every: int = 1000
     eval_pairs: int = 1024
+    eval_split: str = "test"
     shapes_per_category: int | None = None
     checkpoint_minutes: float = 5.0
     pair_overrides: tuple[tuple[str, object], ...] = ()
@@ -82,10 +84,10 @@ def held_out_pairs(config: PretrainConfig, num_pairs: int, split: str = "test", 
     """A fixed, seeded list of labelled pair batches from ``split`` (the same on every call)."""
     from defcorn_env.datagen.pairs import make_pair_batch
 
+    batch_size = min(batch_size, num_pairs)
     arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, batch_size)
     key = jax.random.PRNGKey(EVAL_SEED)
-    return [make_pair_batch(jax.random.fold_in(key, i), arrays, pair_config)
-            for i in range(max(1, num_pairs // batch_size))]
+    return [make_pair_batch(jax.random.fold_in(key, i), arrays, pair_config) for i in range(num_pairs // batch_size)]
 
 
 def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[str, float]:
@@ -99,9 +101,10 @@ def restore_or_create(folder: Path, model_config: OricornConfig, seed: int) -> t
     state = create_train_state(jax.random.PRNGKey(seed), model_config)
     if not (folder / "meta.json").exists():
         return state, 0
+    stored = load_meta(folder)["config"].get("model")
+    if stored != dataclasses.asdict(model_config):
+        raise CheckpointError(f"checkpoint {folder} was trained with another model config: {stored}")
     restored, meta = restore(folder, state)
-    if meta["config"]["model"] != dataclasses.asdict(model_config):
-        raise CheckpointError(f"checkpoint {folder} was trained with another model config: {meta['config']['model']}")
     return restored, int(meta["step"])
 
 
@@ -121,7 +124,7 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     state, step = restore_or_create(ckpt, model_config, config.seed)
     meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
     batches = shard_batches(data, config, step) if data else online_batches(config, step)
-    eval_set = held_out_pairs(config, config.eval_pairs)
+    eval_set = held_out_pairs(config, config.eval_pairs, split=config.eval_split)
     log = (workdir / "metrics.jsonl").open("a")
 
     def record(kind: str, values: dict) -> None:
