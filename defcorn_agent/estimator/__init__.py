@@ -1,0 +1,1 @@
+"""DEF: the diffusion multi-view estimator of oriCORN states."""
