@@ -20,7 +20,6 @@ from pathlib import Path
 import defcorn_env  # noqa: F401  (MUJOCO_GL before mujoco)
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from defcorn_agent.oricorn.config import default_config
@@ -29,6 +28,7 @@ from defcorn_agent.oricorn.weights import load_weights
 from defcorn_env.datagen.pairs import default_pair_config, make_pair_batch
 from defcorn_env.datagen.pool import build_shape_pool
 from defcorn_env.geometry import COLLISION_TOL, parts_collide
+from defcorn_env.geometry.reference import PartsModel
 
 
 def _best_rate(fn, items: int, repeats: int) -> float:
@@ -52,28 +52,11 @@ def posed_parts(pool, batch: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mujoco_collisions(parts: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float]:
-    """MuJoCo's verdict for each pair (any part pair at distance <= 0) and the seconds it took."""
-    spec, geoms = mujoco.MjSpec(), []
-    for i in range(len(parts)):
-        per_object = []
-        for k in range(2):
-            names = []
-            for j in np.flatnonzero(mask[i, k]):
-                name = f"p{i}_{k}_{j}"
-                spec.add_mesh(name=name, uservert=np.unique(parts[i, k, j], axis=0).astype(float).ravel().tolist())
-                spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, contype=0,
-                                        conaffinity=0)
-                names.append(name)
-            per_object.append(names)
-        geoms.append(per_object)
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    ids = [([model.geom(a).id for a in ga], [model.geom(b).id for b in gb]) for ga, gb in geoms]
+    """MuJoCo's verdict for each pair (some part pair within COLLISION_TOL) and the seconds it took."""
+    reference = PartsModel([parts[i, k][mask[i, k]] for i in range(len(parts)) for k in range(2)])
     start = time.perf_counter()
     # distmax caps the search (MuJoCo returns distmax beyond it): a small one is MuJoCo's fast yes/no test.
-    hits = np.array([any(mujoco.mj_geomDistance(model, data, a, b, 1e-3, None) <= COLLISION_TOL for a in ga for b in gb)
-                     for ga, gb in ids])
+    hits = np.array([reference.distance(2 * i, 2 * i + 1, distmax=1e-3) <= COLLISION_TOL for i in range(len(parts))])
     return hits, time.perf_counter() - start
 
 

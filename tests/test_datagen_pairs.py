@@ -1,7 +1,6 @@
 """oriCORN pair generator: shapes, determinism, and labels against trimesh and MuJoCo."""
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pytest
 import trimesh
@@ -9,6 +8,7 @@ import trimesh
 from defcorn_env.datagen.pairs import default_pair_config, generate_pair_shard, label_balance
 from defcorn_env.datagen.pool import BOARD_DIMS, SOURCES, build_shape_pool
 from defcorn_env.geometry import ray_mesh, winding_number
+from defcorn_env.geometry.reference import PartsModel
 
 NUM_BOARDS = 4
 MIN_AGREEMENT = 0.99
@@ -162,27 +162,14 @@ def test_rays_match_trimesh(pool, shard):
 
 def test_collision_matches_mujoco(pool, shard):
     n = 48
-    spec, geoms = mujoco.MjSpec(), []
+    objects = []
     for i in range(n):
-        per_object = []
         for k in range(2):
             row = shard["shape_index"][i, k]
             parts = pool.parts[row][pool.part_mask[row]]
-            posed = shard["scale"][i, k] * parts @ shard["rotation"][i, k].T + shard["translation"][i, k]
-            ids = []
-            for j, part in enumerate(posed):
-                name = f"p{i}_{k}_{j}"
-                spec.add_mesh(name=name, uservert=np.unique(part, axis=0).astype(float).ravel().tolist())
-                spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name,
-                                        contype=0, conaffinity=0)
-                ids.append(name)
-            per_object.append(ids)
-        geoms.append(per_object)
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    ref = np.array([min(mujoco.mj_geomDistance(model, data, model.geom(a).id, model.geom(b).id, 2.0, None)
-                        for a in ga for b in gb) for ga, gb in geoms])
+            objects.append(shard["scale"][i, k] * parts @ shard["rotation"][i, k].T + shard["translation"][i, k])
+    reference = PartsModel(objects)
+    ref = np.array([reference.distance(2 * i, 2 * i + 1) for i in range(n)])
     keep = np.abs(ref) > MARGIN
     col, dist = shard["collision"][:n], shard["distance"][:n]
     assert 0.2 < (ref < 0).mean() < 0.8 and keep.mean() > 0.7
