@@ -22,6 +22,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
+    p.add_argument("--object-chunk", type=int, default=None,
+                   help="objects the pair generator labels at once (GPU: 256; memory ~ chunk * 17 MB)")
     p.add_argument("--model", choices=("default", "small"), default="default", help="model size (small: CPU runs)")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
@@ -53,7 +55,9 @@ def train_main(argv: list[str] | None = None) -> int:
         return 0
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
-                            shapes_per_category=args.shapes_per_category)
+                            shapes_per_category=args.shapes_per_category,
+                            pair_overrides=(("object_chunk", args.object_chunk), ("query_chunk", 128))
+                            if args.object_chunk else ())
     model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
     summary = pretrain(args.workdir, args.minutes, args.steps, config, model_config, data=args.data,
                        progress=not args.no_progress)
@@ -71,8 +75,8 @@ def eval_main(argv: list[str] | None = None) -> int:
 
     params, model_config, meta = load_weights(args.weights)
     trained_with = meta["config"].get("pretrain", {})  # held-out pairs drawn as the training pairs were
-    config = PretrainConfig(shapes_per_category=args.shapes_per_category,
-                            pair_overrides=tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ())))
+    sizes = tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ()) if not kv[0].endswith("_chunk"))
+    config = PretrainConfig(shapes_per_category=args.shapes_per_category, pair_overrides=sizes)
     metrics = evaluate(params, model_config, held_out_pairs(config, args.pairs, split=args.split))
     result = {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
               "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},
