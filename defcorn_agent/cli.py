@@ -2,6 +2,7 @@
 
     defcorn-train oricorn --workdir runs/oricorn --minutes 8       # resumes from runs/oricorn/checkpoint
     defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
+    defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
 """
 from __future__ import annotations
@@ -32,6 +33,34 @@ def _train_parser(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _estimator_train_parser(sub) -> None:
+    p = sub.add_parser("estimator", help="train the DEF estimator on a defcorn-datagen scenes folder")
+    p.add_argument("--workdir", type=Path, required=True, help="checkpoint + metrics.jsonl (resumed if present)")
+    p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
+    p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
+    p.add_argument("--variant", choices=("def", "detr3d"), default="def")
+    p.add_argument("--model", choices=("default", "small"), default="default", help="network size (small: CPU runs)")
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _train_estimator(args) -> dict:
+    from defcorn_agent.estimator import config as estimator_configs
+    from defcorn_agent.estimator.train import EstimatorTrainConfig, train_estimator
+    from defcorn_agent.oricorn.weights import load_weights
+
+    oricorn_config = load_weights(args.oricorn_weights)[1]
+    make = estimator_configs.small_config if args.model == "small" else estimator_configs.default_config
+    config = make(oricorn_config, variant=args.variant)
+    train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every)
+    return train_estimator(args.workdir, args.data, args.minutes, args.steps, config, train, args.oricorn_weights,
+                           progress=not args.no_progress)
+
+
 def _eval_parser(sub) -> None:
     p = sub.add_parser("oricorn", help="accuracy of oriCORN's decoders on held-out (test split) pairs")
     p.add_argument("--weights", type=Path, default=None, help="weights folder (default: the shipped ones)")
@@ -44,8 +73,13 @@ def _eval_parser(sub) -> None:
 def train_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="defcorn-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    _train_parser(parser.add_subparsers(dest="component", required=True))
+    sub = parser.add_subparsers(dest="component", required=True)
+    _train_parser(sub)
+    _estimator_train_parser(sub)
     args = parser.parse_args(argv)
+    if args.component == "estimator":
+        print(json.dumps(_train_estimator(args), indent=2))
+        return 0
     from defcorn_agent.oricorn import config as model_configs
     from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
     from defcorn_agent.oricorn.weights import export_weights

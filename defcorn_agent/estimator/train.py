@@ -1,0 +1,99 @@
+"""Resumable DEF training on a ``defcorn-datagen scenes`` folder (the "def" and "detr3d" variants).
+
+Targets are oriCORN states of the true surface clouds, encoded with the given oriCORN weights
+(``defcorn_agent.estimator.data``); the loss is the recurrent (h = 4) x0-prediction set loss with
+Hungarian matching of ``defcorn_agent.estimator.losses``. A work folder holds ``checkpoint/`` and
+``metrics.jsonl``; calling ``train_estimator`` again on it resumes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+
+from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
+from defcorn_agent.estimator import diffusion, model
+from defcorn_agent.estimator.config import EstimatorConfig, default_config
+from defcorn_agent.estimator.data import estimator_batches
+from defcorn_agent.estimator.losses import create_train_state, make_train_step
+
+TRAINABLE_VARIANTS = ("def", "detr3d")  # NonDM regresses from learned queries: it needs its own loss
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimatorTrainConfig:
+    """How to train (the network itself is an ``EstimatorConfig``)."""
+
+    batch_size: int = 16
+    seed: int = 0
+    log_every: int = 50
+    recurrent_h: int = 4
+    learning_rate: float = 4e-4
+    checkpoint_minutes: float = 5.0
+
+
+def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
+    """The jitted ``train_step(state, batch, key) -> (state, metrics)`` for ``config``."""
+    if config.variant not in TRAINABLE_VARIANTS:
+        raise ValueError(f"training supports the variants {TRAINABLE_VARIANTS}, not {config.variant!r}")
+    step = make_train_step(
+        lambda p, f, c, s, t: model.denoise(p, f, c, s, t, config),
+        lambda p, rgb, c: model.image_features(p, rgb, c, config),
+        lambda p, f: model.segment(p, f, config),
+        lambda k, s, t, c: diffusion.q_sample_state(k, s, t, c, config),
+        config.train_timesteps, train.recurrent_h, num_slots=config.num_slots, cameras_fn=model.make_cameras)
+    return jax.jit(step)
+
+
+def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_steps: int | None = None,
+                    config: EstimatorConfig | None = None, train: EstimatorTrainConfig = EstimatorTrainConfig(),
+                    oricorn_weights: str | Path | None = None, progress: bool = True) -> dict:
+    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary."""
+    from tqdm import tqdm
+
+    from defcorn_agent.oricorn.weights import load_weights
+
+    oricorn_params, oricorn_config, oricorn_meta = load_weights(oricorn_weights)
+    config = config or default_config(oricorn_config)
+    if (config.z_channels, config.num_rep_points) != (oricorn_config.z_channels, oricorn_config.num_rep_points):
+        raise ValueError("the estimator's z_channels / num_rep_points must match the oriCORN weights' "
+                         f"({oricorn_config.z_channels}, {oricorn_config.num_rep_points})")
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    ckpt = workdir / "checkpoint"
+    meta_config = json.loads(json.dumps({"estimator": dataclasses.asdict(config), "train": dataclasses.asdict(train),
+                                         "oricorn_sha256": oricorn_meta["sha256"]}))  # as stored: tuples -> lists
+    state = create_train_state(model.init_params(jax.random.PRNGKey(train.seed), config), train.learning_rate)
+    step = 0
+    if (ckpt / "meta.json").exists():
+        stored = load_meta(ckpt)["config"]
+        if stored.get("estimator") != meta_config["estimator"] or stored.get("oricorn_sha256") != oricorn_meta["sha256"]:
+            raise CheckpointError(f"checkpoint {ckpt} was trained with another estimator config or oriCORN weights")
+        state, meta = restore(ckpt, state)
+        step = int(meta["step"])
+    train_step = build_train_step(config, train)
+    batches = estimator_batches(data, train.batch_size, oricorn_params, oricorn_config, seed=train.seed + step)
+    key = jax.random.PRNGKey(train.seed + 1)
+    first, metrics_row = step, {}
+    start = last_ckpt = time.perf_counter()
+    with (workdir / "metrics.jsonl").open("a") as log, \
+            tqdm(desc=f"DEF ({config.variant})", unit="step", initial=step, total=max_steps, disable=not progress) as bar:
+        while (max_steps is None or step < max_steps) and time.perf_counter() - start < 60 * minutes:
+            state, metrics = train_step(state, next(batches), jax.random.fold_in(key, step))
+            step += 1
+            bar.update(1)
+            if step % train.log_every == 0 or step == max_steps:
+                metrics_row = {k: jax.device_get(v).tolist() for k, v in metrics.items()}
+                log.write(json.dumps({"step": step, "time": time.time(), **metrics_row}) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{metrics_row['loss']:.3f}")
+            if time.perf_counter() - last_ckpt > 60 * train.checkpoint_minutes:
+                save(ckpt, state, meta_config, step)
+                last_ckpt = time.perf_counter()
+    seconds = time.perf_counter() - start
+    save(ckpt, state, meta_config, step)
+    return {"step": step, "steps_this_run": step - first, "seconds": seconds,
+            "scenes_per_s": (step - first) * train.batch_size / max(seconds, 1e-9), "last_metrics": metrics_row}

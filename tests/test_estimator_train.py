@@ -1,0 +1,52 @@
+"""DEF training driver: the real network learns on a tiny scene set, resumes, refuses mismatches."""
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from defcorn_agent.checkpoint import CheckpointError, save
+from defcorn_agent.estimator.config import small_config
+from defcorn_agent.estimator.train import EstimatorTrainConfig, train_estimator
+from defcorn_agent.oricorn import config as oricorn_configs
+from defcorn_agent.oricorn.model import init_params
+from defcorn_env.datagen import cli
+
+TRAIN = EstimatorTrainConfig(batch_size=2, log_every=1, learning_rate=3e-3)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("def")
+    oricorn = oricorn_configs.small_config()
+    # Random (untrained) oriCORN weights: enough to make targets for a driver test, never shipped.
+    weights = save(root / "oricorn", init_params(jax.random.PRNGKey(0), oricorn),
+                   {"model": dataclasses.asdict(oricorn)}, step=0)
+    assert cli.main(["scenes", "--out", str(root / "scenes"), "--shards", "1", "--shard-size", "4",
+                     "--image-size", "16x28", "--no-progress"]) == 0
+    config = small_config(oricorn)
+    first = train_estimator(root / "run", root / "scenes", minutes=5, max_steps=30, config=config, train=TRAIN,
+                            oricorn_weights=weights, progress=False)
+    return root, weights, config, first
+
+
+def test_loss_falls_on_a_tiny_scene_set(setup):
+    root, _, _, first = setup
+    rows = [json.loads(line) for line in (root / "run" / "metrics.jsonl").read_text().splitlines()]
+    losses = np.array([r["loss"] for r in rows])
+    assert first["step"] == 30 and len(losses) == 30 and np.all(np.isfinite(losses))
+    assert losses[-5:].mean() < 0.8 * losses[:5].mean()
+
+
+def test_resumes_and_refuses_other_settings(setup):
+    root, weights, config, _ = setup
+    again = train_estimator(root / "run", root / "scenes", minutes=5, max_steps=31, config=config, train=TRAIN,
+                            oricorn_weights=weights, progress=False)
+    assert again["step"] == 31 and again["steps_this_run"] == 1
+    with pytest.raises(CheckpointError, match="another estimator config"):
+        train_estimator(root / "run", root / "scenes", minutes=5, max_steps=32,
+                        config=dataclasses.replace(config, num_slots=5), train=TRAIN, oricorn_weights=weights)
+    with pytest.raises(ValueError, match="variants"):
+        train_estimator(root / "other", root / "scenes", minutes=5, max_steps=1,
+                        config=dataclasses.replace(config, variant="nondm"), train=TRAIN, oricorn_weights=weights)
