@@ -78,3 +78,12 @@ def _check_shapes(template: Any, restored: Any, folder: Path) -> None:
         if np.shape(want) != np.shape(got):
             raise CheckpointError(f"checkpoint {folder} does not fit this model: "
                                   f"{jax.tree_util.keystr(path)} has shape {np.shape(got)}, expected {np.shape(want)}")
+
+
+def export_params(checkpoint: str | Path, out: str | Path, template_state: Any) -> Path:
+    """Write the ``params`` of a training checkpoint (a flax TrainState like ``template_state``) as a
+    weights folder: the same format, with the checkpoint's config, step and extra metadata."""
+    state, meta = restore(checkpoint, template_state)
+    extra = {k: v for k, v in meta.items() if k not in ("config", "step", "sha256")}
+    return save(out, state.params, meta["config"], meta["step"], **extra)
+

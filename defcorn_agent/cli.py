@@ -4,6 +4,7 @@
     defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
     defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
+    defcorn-eval  estimation --weights runs/def/weights --data data/scenes_test [--samples 32]
 """
 from __future__ import annotations
 
@@ -45,14 +46,17 @@ def _estimator_train_parser(sub) -> None:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
     p.add_argument("--no-progress", action="store_true")
 
 
 def _train_estimator(args) -> dict:
     from defcorn_agent.estimator import config as estimator_configs
-    from defcorn_agent.estimator.train import EstimatorTrainConfig, train_estimator
+    from defcorn_agent.estimator.train import EstimatorTrainConfig, export_estimator, train_estimator
     from defcorn_agent.oricorn.weights import load_weights
 
+    if args.export:
+        return {"exported": str(export_estimator(args.workdir / "checkpoint", args.export))}
     oricorn_config = load_weights(args.oricorn_weights)[1]
     make = estimator_configs.small_config if args.model == "small" else estimator_configs.default_config
     config = make(oricorn_config, variant=args.variant)
@@ -99,11 +103,41 @@ def train_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _estimation_eval_parser(sub) -> None:
+    p = sub.add_parser("estimation", help="AP at 3D IoU 0.25/0.5 and Chamfer of the estimator on held-out scenes")
+    p.add_argument("--weights", type=Path, required=True, help="estimator weights (defcorn-train estimator --export)")
+    p.add_argument("--oricorn-weights", type=Path, default=None, help="default: the shipped ones")
+    p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
+    p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+
+
+def _eval_estimation(args) -> dict:
+    from defcorn_agent.estimator.evaluate import evaluate_estimator
+    from defcorn_agent.estimator.train import load_estimator
+    from defcorn_agent.oricorn.weights import load_weights
+
+    params, config, _ = load_estimator(args.weights)
+    oricorn_params, oricorn_config, _ = load_weights(args.oricorn_weights)
+    return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes)
+
+
 def eval_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="defcorn-eval", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    _eval_parser(parser.add_subparsers(dest="component", required=True))
+    sub = parser.add_subparsers(dest="component", required=True)
+    _eval_parser(sub)
+    _estimation_eval_parser(sub)
     args = parser.parse_args(argv)
+    if args.component == "estimation":
+        result = _eval_estimation(args)
+        text = json.dumps(result, indent=2)
+        print(text)
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(text)
+        return 0
     from defcorn_agent.oricorn.pretrain import OFFICIAL_REFERENCE, TARGETS, PretrainConfig, evaluate, held_out_pairs
     from defcorn_agent.oricorn.weights import load_weights
 

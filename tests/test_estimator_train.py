@@ -50,3 +50,18 @@ def test_resumes_and_refuses_other_settings(setup):
     with pytest.raises(ValueError, match="variants"):
         train_estimator(root / "other", root / "scenes", minutes=5, max_steps=1,
                         config=dataclasses.replace(config, variant="nondm"), train=TRAIN, oricorn_weights=weights)
+
+
+def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):
+    from defcorn_agent import cli as agent_cli
+
+    root, weights, config, _ = setup
+    assert agent_cli.train_main(["estimator", "--workdir", str(root / "run"), "--data", str(root / "scenes"),
+                                 "--export", str(tmp_path / "def")]) == 0
+    capsys.readouterr()
+    assert agent_cli.eval_main(["estimation", "--weights", str(tmp_path / "def"), "--oricorn-weights", str(weights),
+                                "--data", str(root / "scenes"), "--samples", "2", "--max-scenes", "2",
+                                "--out", str(tmp_path / "eval.json")]) == 0
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert result["num_scenes"] == 2 and result["num_ground_truth"] >= 2
+    assert 0.0 <= result["AP25"] <= 1.0 and result["inference_s"] > 0 and result["paper"]["AP25"] == 0.528

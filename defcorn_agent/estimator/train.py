@@ -14,7 +14,7 @@ from pathlib import Path
 
 import jax
 
-from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
+from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore, save
 from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
@@ -97,3 +97,24 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
     save(ckpt, state, meta_config, step)
     return {"step": step, "steps_this_run": step - first, "seconds": seconds,
             "scenes_per_s": (step - first) * train.batch_size / max(seconds, 1e-9), "last_metrics": metrics_row}
+
+
+def _config_from_meta(folder: Path) -> EstimatorConfig:
+    try:
+        return EstimatorConfig(**load_meta(folder)["config"]["estimator"])
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{folder} does not record an estimator config: {exc}") from exc
+
+
+def export_estimator(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the params of a training checkpoint as an estimator weights folder."""
+    config = _config_from_meta(Path(checkpoint))
+    return export_params(checkpoint, out, create_train_state(model.init_params(jax.random.PRNGKey(0), config)))
+
+
+def load_estimator(folder: str | Path) -> tuple[dict, EstimatorConfig, dict]:
+    """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted."""
+    config = _config_from_meta(Path(folder))
+    params, meta = restore(folder, model.init_params(jax.random.PRNGKey(0), config))
+    return params, config, meta
+

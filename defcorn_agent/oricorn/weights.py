@@ -10,7 +10,7 @@ from pathlib import Path
 
 import jax
 
-from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
+from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import init_params
 from defcorn_env.paths import ASSETS_DIR
@@ -27,14 +27,10 @@ def _config_from_meta(meta: dict, folder: Path) -> OricornConfig:
 
 def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     """Write the params of a pre-training checkpoint (a TrainState) as a weights folder."""
-    checkpoint = Path(checkpoint)
-    meta = load_meta(checkpoint)
-    config = _config_from_meta(meta, checkpoint)
     from defcorn_agent.oricorn.losses import create_train_state
 
-    state, meta = restore(checkpoint, create_train_state(jax.random.PRNGKey(0), config))
-    extra = {k: v for k, v in meta.items() if k not in ("config", "step", "sha256")}
-    return save(out, state.params, meta["config"], meta["step"], **extra)
+    config = _config_from_meta(load_meta(checkpoint), Path(checkpoint))
+    return export_params(checkpoint, out, create_train_state(jax.random.PRNGKey(0), config))
 
 
 def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:

@@ -1,0 +1,85 @@
+"""The estimation benchmark: AP at 3D IoU 0.25 / 0.5 and Chamfer on held-out scenes, with timings.
+
+Each scene of a ``defcorn-datagen scenes`` folder (use ``--split test``: novel shapes) goes through
+``diffusion.estimate`` with B sample sets; the set with the highest mean confidence of its kept
+slots is scored (refinement, when given, re-ranks the sets by mask IoU instead). Every kept slot
+becomes a surface cloud sampled from f_occ, and boxes / IoU / AP come from ``metrics``. Timings
+are wall-clock per scene after a warm-up scene (compilation excluded), on the default device.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from defcorn_agent.estimator.config import EstimatorConfig
+from defcorn_agent.estimator.diffusion import Estimate, estimate
+from defcorn_agent.estimator.metrics import evaluate_scenes, occupancy_point_cloud
+from defcorn_agent.oricorn.config import OricornConfig
+from defcorn_agent.oricorn.model import occupancy
+from defcorn_env.objects import CATEGORIES
+
+PAPER = {"AP25": 0.528, "AP50": 0.109, "total_s": 0.349}   # DEF-oriCORN, the paper's estimation table
+TARGETS = {"AP25": 0.70, "AP50": 0.30, "total_s": 0.10}    # this project's, on one GPU
+
+
+def _best_set(result: Estimate) -> int:
+    confidence = np.asarray(result.confidence) * np.asarray(result.keep)
+    return int(np.argmax(confidence.sum(1) / np.maximum(np.asarray(result.keep).sum(1), 1)))
+
+
+def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,
+                       scenes: str | Path, num_samples: int = 1, max_scenes: int | None = None,
+                       refine_fn: Callable[[dict, Estimate], tuple[Estimate, np.ndarray]] | None = None,
+                       num_points: int = 512, seed: int = 0, progress: bool = True) -> dict:
+    """The benchmark numbers over (up to ``max_scenes``) scenes of a folder.
+
+    refine_fn(record, estimate) -> (refined estimate, per-set scores (B,)): optional; the best-scoring set is used.
+    Returns evaluate_scenes' numbers plus inference_s / refinement_s / total_s (mean per scene) and the
+    paper's numbers and targets for comparison.
+    """
+    from tqdm import tqdm
+
+    from defcorn_env.datagen import ShardLoader
+
+    occ_fn = lambda s, q: occupancy(oricorn_params, s, q, oricorn_config)  # noqa: E731
+    clouds = jax.jit(jax.vmap(lambda s, k: occupancy_point_cloud(occ_fn, s, k, num_points)))
+    loader = ShardLoader(scenes, 1, shuffle=False, device_put=False)
+    total = loader.num_items if max_scenes is None else min(max_scenes, loader.num_items)
+    preds, confs, gts, cats, times = [], [], [], [], []
+    key = jax.random.PRNGKey(seed)
+    for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
+        if i >= total:
+            break
+        record = {k: v[0] for k, v in batch.items()}
+        args = (params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"])
+        run = lambda: jax.block_until_ready(estimate(*args, config=config, key=jax.random.fold_in(key, i),  # noqa: E731
+                                                     num_samples=num_samples))
+        if i == 0:
+            run()  # compile outside the timings
+        start = time.perf_counter()
+        result = run()
+        inference = time.perf_counter() - start
+        refinement, best = 0.0, _best_set(result)
+        if refine_fn is not None:
+            start = time.perf_counter()
+            result, scores = refine_fn(record, result)
+            refinement, best = time.perf_counter() - start, int(np.argmax(scores))
+        times.append((inference, refinement))
+        kept = np.flatnonzero(np.asarray(result.keep[best]))
+        states = jax.tree.map(lambda x: x[best], result.states)
+        points = np.asarray(clouds(states, jax.random.split(jax.random.fold_in(key, 10**6 + i), config.num_slots)))
+        preds.append([points[k] for k in kept])
+        confs.append([float(result.confidence[best, k]) for k in kept])
+        valid = np.flatnonzero(record["object_mask"])
+        gts.append([record["points"][k] for k in valid])
+        cats.append([CATEGORIES[int(record["category"][k])] for k in valid])
+    numbers = evaluate_scenes(preds, confs, gts, cats)
+    inference_s, refinement_s = (float(np.mean(t)) for t in zip(*times))
+    device = jax.devices()[0]
+    return {**numbers, "inference_s": inference_s, "refinement_s": refinement_s,
+            "total_s": inference_s + refinement_s, "num_samples": num_samples, "variant": config.variant,
+            "device": f"{device.platform}:{device.device_kind}", "paper": PAPER, "targets": TARGETS}
