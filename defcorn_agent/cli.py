@@ -110,17 +110,21 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
     p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
     p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
 def _eval_estimation(args) -> dict:
-    from defcorn_agent.estimator.evaluate import evaluate_estimator
+    from defcorn_agent.estimator.evaluate import evaluate_estimator, make_refiner
     from defcorn_agent.estimator.train import load_estimator
     from defcorn_agent.oricorn.weights import load_weights
 
     params, config, _ = load_estimator(args.weights)
     oricorn_params, oricorn_config, _ = load_weights(args.oricorn_weights)
-    return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes)
+    refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps)
+                 if args.refine_steps else None)
+    return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes,
+                              refine_fn)
 
 
 def eval_main(argv: list[str] | None = None) -> int:

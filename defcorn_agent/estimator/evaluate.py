@@ -26,6 +26,33 @@ PAPER = {"AP25": 0.528, "AP50": 0.109, "total_s": 0.349}   # DEF-oriCORN, the pa
 TARGETS = {"AP25": 0.70, "AP50": 0.30, "total_s": 0.10}    # this project's, on one GPU
 
 
+def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig, steps: int = 100,
+                 stride: int = 2) -> Callable[[dict, Estimate], tuple[Estimate, np.ndarray]]:
+    """refine_fn for ``evaluate_estimator``: f_seg's foreground masks as targets, f_ray-rendered masks fitted
+    by ``refine.refine``; returns the refined estimate and each set's final soft IoU."""
+    import functools
+
+    from defcorn_agent.estimator import model
+    from defcorn_agent.estimator.refine import refine
+    from defcorn_agent.oricorn.model import ray
+
+    ray_fn = functools.partial(ray, oricorn_params, config=oricorn_config)  # one object: refine's jit keys on it
+
+    @jax.jit
+    def foreground(rgb, intrinsics, extrinsics, view_mask):
+        cameras = model.make_cameras(intrinsics, extrinsics, view_mask)
+        return jax.nn.sigmoid(model.segment(params, model.image_features(params, rgb, cameras, config), config))
+
+    def refine_fn(record: dict, result: Estimate) -> tuple[Estimate, np.ndarray]:
+        cams = (record["intrinsics"], record["extrinsics"], record["view_mask"])
+        target = foreground(record["rgb"], *cams)
+        out = refine(ray_fn, result.states, result.keep, target, *cams, steps=steps, stride=stride,
+                     top_h=min(2, result.keep.shape[0]))
+        return result._replace(states=jax.block_until_ready(out.states)), np.asarray(out.iou)
+
+    return refine_fn
+
+
 def _best_set(result: Estimate) -> int:
     confidence = np.asarray(result.confidence) * np.asarray(result.keep)
     return int(np.argmax(confidence.sum(1) / np.maximum(np.asarray(result.keep).sum(1), 1)))
