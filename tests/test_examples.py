@@ -19,3 +19,13 @@ def test_contact_sheet_example_writes_picture_and_scene_specs(tmp_path):
         assert im.width > 300
     scenes = json.loads(out.with_suffix(".json").read_text())
     assert [s["kind"] for s in scenes] == ["table", "shelf"]
+
+
+def test_estimate_scene_example_draws_every_sample(tmp_path):
+    spec = importlib.util.spec_from_file_location("estimate_scene_example", EXAMPLE.with_name("estimate_scene.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = module.main(["--untrained", "--size", "16", "28", "--samples", "2", "--threshold", "0",
+                       "--out", str(tmp_path / "estimate.png")])
+    with Image.open(out) as im:
+        assert im.width > 300 and im.height > 200
