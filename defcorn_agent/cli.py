@@ -15,39 +15,36 @@ import sys
 from pathlib import Path
 
 
-def _train_parser(sub) -> None:
-    p = sub.add_parser("oricorn", help="pre-train oriCORN on generated object pairs")
+def _run_arguments(p: argparse.ArgumentParser, batch_size: int) -> None:
+    """What every resumable training run takes: work folder, budget, batch, seed, logging, export."""
     p.add_argument("--workdir", type=Path, required=True, help="checkpoint + metrics.jsonl (resumed if present)")
     p.add_argument("--minutes", type=float, default=10.0, help="wall-time budget of this run")
     p.add_argument("--steps", type=int, default=None, help="stop at this total step count")
-    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--batch-size", type=int, default=batch_size)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", choices=("default", "small"), default="default", help="network size (small: CPU runs)")
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _train_parser(sub) -> None:
+    p = sub.add_parser("oricorn", help="pre-train oriCORN on generated object pairs")
+    _run_arguments(p, batch_size=128)
     p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
     p.add_argument("--object-chunk", type=int, default=None,
                    help="objects the pair generator labels at once (GPU: 256; memory ~ chunk * 17 MB)")
-    p.add_argument("--model", choices=("default", "small"), default="default", help="model size (small: CPU runs)")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
-    p.add_argument("--log-every", type=int, default=50)
-    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
-    p.add_argument("--no-progress", action="store_true")
 
 
 def _estimator_train_parser(sub) -> None:
     p = sub.add_parser("estimator", help="train the DEF estimator on a defcorn-datagen scenes folder")
-    p.add_argument("--workdir", type=Path, required=True, help="checkpoint + metrics.jsonl (resumed if present)")
+    _run_arguments(p, batch_size=16)
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
     p.add_argument("--variant", choices=("def", "detr3d"), default="def")
-    p.add_argument("--model", choices=("default", "small"), default="default", help="network size (small: CPU runs)")
-    p.add_argument("--minutes", type=float, default=10.0)
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log-every", type=int, default=50)
-    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
-    p.add_argument("--no-progress", action="store_true")
 
 
 def _train_estimator(args) -> dict:
