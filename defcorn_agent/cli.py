@@ -44,7 +44,7 @@ def _estimator_train_parser(sub) -> None:
     _run_arguments(p, batch_size=16)
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
-    p.add_argument("--variant", choices=("def", "detr3d"), default="def")
+    p.add_argument("--variant", choices=("def", "detr3d", "nondm"), default="def")
 
 
 def _train_estimator(args) -> dict:

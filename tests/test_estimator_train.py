@@ -47,9 +47,16 @@ def test_resumes_and_refuses_other_settings(setup):
     with pytest.raises(CheckpointError, match="another estimator config"):
         train_estimator(root / "run", root / "scenes", minutes=5, max_steps=32,
                         config=dataclasses.replace(config, num_slots=5), train=TRAIN, oricorn_weights=weights)
-    with pytest.raises(ValueError, match="variants"):
-        train_estimator(root / "other", root / "scenes", minutes=5, max_steps=1,
-                        config=dataclasses.replace(config, variant="nondm"), train=TRAIN, oricorn_weights=weights)
+
+
+def test_nondm_baseline_trains_by_regression_from_its_queries(setup):
+    root, weights, config, _ = setup
+    run = train_estimator(root / "nondm", root / "scenes", minutes=5, max_steps=3,
+                          config=dataclasses.replace(config, variant="nondm"), train=TRAIN, oricorn_weights=weights,
+                          progress=False)
+    rows = [json.loads(line) for line in (root / "nondm" / "metrics.jsonl").read_text().splitlines()]
+    assert run["step"] == 3 and np.all(np.isfinite([r["loss"] for r in rows]))
+    assert np.shape(rows[-1]["centre_error"]) == (1,)  # one round: no recurrent denoising
 
 
 def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):

@@ -1,4 +1,4 @@
-"""Resumable DEF training on a ``defcorn-datagen scenes`` folder (the "def" and "detr3d" variants).
+"""Resumable DEF training on a ``defcorn-datagen scenes`` folder (variants def, detr3d and nondm).
 
 Targets are oriCORN states of the true surface clouds, encoded with the given oriCORN weights
 (``defcorn_agent.estimator.data``); the loss is the recurrent (h = 4) x0-prediction set loss with
@@ -13,14 +13,13 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore, save
 from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
 from defcorn_agent.estimator.losses import create_train_state, make_train_step
-
-TRAINABLE_VARIANTS = ("def", "detr3d")  # NonDM regresses from learned queries: it needs its own loss
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,15 +35,24 @@ class EstimatorTrainConfig:
 
 
 def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
-    """The jitted ``train_step(state, batch, key) -> (state, metrics)`` for ``config``."""
-    if config.variant not in TRAINABLE_VARIANTS:
-        raise ValueError(f"training supports the variants {TRAINABLE_VARIANTS}, not {config.variant!r}")
+    """The jitted ``train_step(state, batch, key) -> (state, metrics)`` for ``config``.
+
+    def / detr3d: recurrent x0-prediction from noised targets (h = ``train.recurrent_h`` rounds).
+    nondm: the same set loss on one pass from the learned queries (no noise, one round), i.e. regression.
+    """
+    if config.variant == "nondm":
+        start = jnp.zeros((), jnp.int32)
+        denoise = lambda p, f, c, s, t: model.denoise(p, f, c, model.learned_queries(p, config), start, config)  # noqa: E731
+        rounds = 1
+    else:
+        denoise = lambda p, f, c, s, t: model.denoise(p, f, c, s, t, config)  # noqa: E731
+        rounds = train.recurrent_h
     step = make_train_step(
-        lambda p, f, c, s, t: model.denoise(p, f, c, s, t, config),
+        denoise,
         lambda p, rgb, c: model.image_features(p, rgb, c, config),
         lambda p, f: model.segment(p, f, config),
         lambda k, s, t, c: diffusion.q_sample_state(k, s, t, c, config),
-        config.train_timesteps, train.recurrent_h, num_slots=config.num_slots, cameras_fn=model.make_cameras)
+        config.train_timesteps, rounds, num_slots=config.num_slots, cameras_fn=model.make_cameras)
     return jax.jit(step)
 
 
