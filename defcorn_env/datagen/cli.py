@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--no-progress", action="store_true")
     pairs = sub.choices["pairs"]
     pairs.add_argument("--batch-size", type=_positive, default=None, help="pairs per jitted batch")
+    pairs.add_argument("--object-chunk", type=_positive, default=None,
+                       help="objects labelled at once (GPU: 256; memory ~ chunk * 17 MB)")
     pairs.add_argument("--shapes-per-category", type=_positive, default=None,
                        help="use only this many library shapes per category (small runs)")
     scenes = sub.choices["scenes"]
@@ -69,6 +71,8 @@ def _pair_job(args) -> tuple[Manifest, object, object]:
     config = default_pair_config()
     if args.batch_size:
         config = dataclasses.replace(config, batch_size=args.batch_size)
+    if args.object_chunk:
+        config = dataclasses.replace(config, object_chunk=args.object_chunk, query_chunk=128)
     if args.shard_size % config.batch_size:
         raise SystemExit(f"--shard-size {args.shard_size} must be a multiple of the batch size {config.batch_size}")
     manifest = Manifest("pairs", args.seed, args.shards, args.shard_size,
