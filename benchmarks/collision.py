@@ -82,8 +82,11 @@ def main(argv: list[str] | None = None) -> dict:
     labels = np.asarray(batch["collision"])
 
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  (B, 2, ...) -> (2B, ...)
-    states = jax.jit(lambda p, x, c, r: encode_batch(p, x, c, r, config))(
-        params, flat(batch["points"]), flat(batch["centroid"]), flat(batch["rep_points"]))
+    encode = jax.jit(lambda p, x, c, r: encode_batch(p, x, c, r, config))
+    chunks = range(0, 2 * args.pairs, 256)  # encoder activations grow with the object count: 256 at a time
+    objects_of = lambda key: flat(batch[key])  # noqa: E731
+    states = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[
+        encode(params, *(objects_of(k)[i:i + 256] for k in ("points", "centroid", "rep_points"))) for i in chunks])
     pairs = jax.tree.map(lambda x: x.reshape((args.pairs, 2) + x.shape[1:]), states)
     state_a, state_b = (jax.tree.map(lambda x, k=k: x[:, k], pairs) for k in (0, 1))
     f_col = jax.jit(jax.vmap(lambda a, b: collision(params, a, b, config)))

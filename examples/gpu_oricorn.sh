@@ -18,5 +18,5 @@ python -m defcorn_agent.cli oricorn --workdir runs/oricorn --minutes "$minutes" 
   --eval-every 1000 --eval-pairs 2048 --no-progress > "$out/train.log" 2>&1
 tail -c 3000 "$out/train.log"
 python -m defcorn_agent.cli oricorn --workdir runs/oricorn --export runs/oricorn/weights
-python benchmarks/collision.py --weights runs/oricorn/weights --pairs 512 --out "$out/collision.json" > /dev/null 2>&1
+python benchmarks/collision.py --weights runs/oricorn/weights --pairs 4096 --out "$out/collision.json" > /dev/null 2>&1
 cp -r runs/oricorn "$out/"
