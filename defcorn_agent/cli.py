@@ -71,33 +71,21 @@ def _eval_parser(sub) -> None:
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
-def train_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="defcorn-train", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="component", required=True)
-    _train_parser(sub)
-    _estimator_train_parser(sub)
-    args = parser.parse_args(argv)
-    if args.component == "estimator":
-        print(json.dumps(_train_estimator(args), indent=2))
-        return 0
+def _train_oricorn(args) -> dict:
     from defcorn_agent.oricorn import config as model_configs
     from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
     from defcorn_agent.oricorn.weights import export_weights
 
     if args.export:
-        print(f"exported {export_weights(args.workdir / 'checkpoint', args.export)}")
-        return 0
+        return {"exported": str(export_weights(args.workdir / "checkpoint", args.export))}
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
                             shapes_per_category=args.shapes_per_category,
                             pair_overrides=(("object_chunk", args.object_chunk), ("query_chunk", 128))
                             if args.object_chunk else ())
     model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
-    summary = pretrain(args.workdir, args.minutes, args.steps, config, model_config, data=args.data,
-                       progress=not args.no_progress)
-    print(json.dumps(summary, indent=2))
-    return 0
+    return pretrain(args.workdir, args.minutes, args.steps, config, model_config, data=args.data,
+                    progress=not args.no_progress)
 
 
 def _estimation_eval_parser(sub) -> None:
@@ -124,21 +112,7 @@ def _eval_estimation(args) -> dict:
                               refine_fn)
 
 
-def eval_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="defcorn-eval", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="component", required=True)
-    _eval_parser(sub)
-    _estimation_eval_parser(sub)
-    args = parser.parse_args(argv)
-    if args.component == "estimation":
-        result = _eval_estimation(args)
-        text = json.dumps(result, indent=2)
-        print(text)
-        if args.out:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(text)
-        return 0
+def _eval_oricorn(args) -> dict:
     from defcorn_agent.oricorn.pretrain import OFFICIAL_REFERENCE, TARGETS, PretrainConfig, evaluate, held_out_pairs
     from defcorn_agent.oricorn.weights import load_weights
 
@@ -147,16 +121,36 @@ def eval_main(argv: list[str] | None = None) -> int:
     sizes = tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ()) if not kv[0].endswith("_chunk"))
     config = PretrainConfig(shapes_per_category=args.shapes_per_category, pair_overrides=sizes)
     metrics = evaluate(params, model_config, held_out_pairs(config, args.pairs, split=args.split))
-    result = {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
-              "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},
-              "depth_mae_m": metrics["depth_mae"], "official_reference": OFFICIAL_REFERENCE, "targets": TARGETS,
-              "model": dataclasses.asdict(model_config)}
-    text = json.dumps(result, indent=2)
+    return {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
+            "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},
+            "depth_mae_m": metrics["depth_mae"], "official_reference": OFFICIAL_REFERENCE, "targets": TARGETS,
+            "model": dataclasses.asdict(model_config)}
+
+
+def _run(prog: str, commands: dict, argv: list[str] | None) -> int:
+    """Parse ``argv`` for ``commands`` {name: (add_parser(sub), handler(args) -> dict)}; print the handler's
+    result as JSON (and write it to ``--out`` where the command has one)."""
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="component", required=True)
+    for add_parser, _ in commands.values():
+        add_parser(sub)
+    args = parser.parse_args(argv)
+    text = json.dumps(commands[args.component][1](args), indent=2)
     print(text)
-    if args.out:
+    if getattr(args, "out", None):
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
     return 0
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    return _run("defcorn-train", {"oricorn": (_train_parser, _train_oricorn),
+                                  "estimator": (_estimator_train_parser, _train_estimator)}, argv)
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    return _run("defcorn-eval", {"oricorn": (_eval_parser, _eval_oricorn),
+                                 "estimation": (_estimation_eval_parser, _eval_estimation)}, argv)
 
 
 if __name__ == "__main__":

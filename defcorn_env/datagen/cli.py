@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from defcorn_env.datagen.storage import (
     GenerationReport, Manifest, generate_shards, load_manifest, read_shard, shard_complete, shard_path,
 )
@@ -102,18 +104,12 @@ def summarise(folder: Path) -> dict:
         from defcorn_env.datagen.pairs import BALANCE_KEYS, label_balance
 
         shards = [read_shard(shard_path(folder, i), BALANCE_KEYS) for i in done]
-        summary["balance"] = label_balance({k: _concat([s[k] for s in shards]) for k in BALANCE_KEYS})
+        summary["balance"] = label_balance({k: np.concatenate([s[k] for s in shards]) for k in BALANCE_KEYS})
     if manifest.kind == "scenes" and done:
         from defcorn_env.datagen.scenes import scene_statistics
 
         summary["statistics"] = scene_statistics([read_shard(shard_path(folder, i)) for i in done])
     return summary
-
-
-def _concat(arrays):
-    import numpy as np
-
-    return np.concatenate(arrays)
 
 
 def main(argv: list[str] | None = None) -> int:

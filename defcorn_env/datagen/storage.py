@@ -243,21 +243,21 @@ class ShardLoader:
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         rng = np.random.default_rng(self.seed)
-        buffer: dict[str, np.ndarray] | None = None
+        size = lambda arrays: len(next(iter(arrays.values()))) if arrays else 0  # noqa: E731
+        buffer: dict[str, np.ndarray] = {}
         shards = self._prefetched()
         exhausted = False
         while True:
-            while not exhausted and (buffer is None or len(next(iter(buffer.values()))) <
-                                     self.buffer_shards * self.manifest.shard_size):
+            while not exhausted and size(buffer) < self.buffer_shards * self.manifest.shard_size:
                 shard = next(shards, None)
                 if shard is None:
                     exhausted = True
                     break
-                buffer = shard if buffer is None else {k: np.concatenate([buffer[k], shard[k]]) for k in buffer}
+                buffer = {k: np.concatenate([buffer[k], v]) if buffer else v for k, v in shard.items()}
                 if self.shuffle:
-                    perm = rng.permutation(len(next(iter(buffer.values()))))
+                    perm = rng.permutation(size(buffer))
                     buffer = {k: v[perm] for k, v in buffer.items()}
-            if buffer is None or len(next(iter(buffer.values()))) < self.batch_size:
+            if size(buffer) < self.batch_size:
                 return
             batch = {k: v[:self.batch_size] for k, v in buffer.items()}
             buffer = {k: v[self.batch_size:] for k, v in buffer.items()}
