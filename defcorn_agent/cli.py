@@ -5,6 +5,7 @@
     defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
     defcorn-eval  estimation --weights runs/def/weights --data data/scenes_test [--samples 32]
+    defcorn-eval  grounding [--clip assets/clip] [--weights assets/oricorn] [--scenes 20]
 """
 from __future__ import annotations
 
@@ -127,6 +128,18 @@ def _eval_oricorn(args) -> dict:
             "model": dataclasses.asdict(model_config)}
 
 
+def _grounding_eval_parser(sub) -> None:
+    from defcorn_agent.grounding.evaluate import add_arguments
+
+    add_arguments(sub.add_parser("grounding", help="top-1 grounding on test scenes; f_ray vs f_occ time"))
+
+
+def _eval_grounding(args) -> dict:
+    from defcorn_agent.grounding.evaluate import run
+
+    return run(args)
+
+
 def _run(prog: str, commands: dict, argv: list[str] | None) -> int:
     """Parse ``argv`` for ``commands`` {name: (add_parser(sub), handler(args) -> dict)}; print the handler's
     result as JSON (and write it to ``--out`` where the command has one)."""
@@ -150,7 +163,8 @@ def train_main(argv: list[str] | None = None) -> int:
 
 def eval_main(argv: list[str] | None = None) -> int:
     return _run("defcorn-eval", {"oricorn": (_eval_parser, _eval_oricorn),
-                                 "estimation": (_estimation_eval_parser, _eval_estimation)}, argv)
+                                 "estimation": (_estimation_eval_parser, _eval_estimation),
+                                 "grounding": (_grounding_eval_parser, _eval_grounding)}, argv)
 
 
 if __name__ == "__main__":

@@ -72,7 +72,7 @@ def test_pool_holds_every_source_with_inert_padding(pool):
         np.testing.assert_allclose(w_pad, w, atol=1e-5)  # float32 sums over 12 vs Fmax terms
         dirs = (pool.centroid[i] - queries + rng.normal(size=queries.shape) * 0.02).astype(np.float32)
         for a, b in zip(ray_mesh(v, f, queries, dirs), ray_mesh(v, f[:nf], queries, dirs)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)  # jax 0.11: 1-ulp reorderings
 
 
 def test_shapes_dtypes_and_poses(pool, shard):

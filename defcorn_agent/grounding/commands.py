@@ -1,0 +1,108 @@
+"""Parse a language command of the paper's templates into object phrases and a spatial relation.
+
+    "Fetch / Give me [obj]"
+    "Place / Move [obj1] [left | right | in front | behind | inside | up] of [obj2]"
+
+with the usual variants: any case, articles ("the", "a", "an"), surrounding punctuation, "please",
+the verbs "bring me / get me / hand me / fetch me" and "put", and the relation phrasings "to the
+left of", "on the right side of", "in front of", "in back of", "inside of", "into", "on top of",
+"onto", "above", ... Relations come back under the env's canonical names
+(``defcorn_env.tasks.commands.RELATIONS``), so every command the env generates parses back to its
+phrases (without the article) and relation.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+
+class CommandError(ValueError):
+    """A command that matches none of the supported forms (the message lists them)."""
+
+
+_FETCH_VERBS = ("give me", "fetch me", "bring me", "get me", "hand me", "fetch")
+_PLACE_VERBS = ("place", "move", "put")
+RELATION_PHRASES: dict[str, tuple[str, ...]] = {  # keys: the env's RELATIONS
+    "left": ("to the left of", "to the left side of", "on the left of", "on the left side of", "left of"),
+    "right": ("to the right of", "to the right side of", "on the right of", "on the right side of", "right of"),
+    "front": ("in front of", "to the front of", "front of"),
+    "behind": ("behind", "in back of", "to the back of", "at the back of"),
+    "inside": ("inside of", "inside", "into", "in"),
+    "up": ("on top of", "up of", "up on", "onto", "on to", "atop", "above", "on"),
+}
+_ARTICLES = ("the", "a", "an")
+
+SUPPORTED_FORMS = (
+    "'Fetch [obj]' or 'Give me [obj]' (also: fetch me, bring me, get me, hand me); "
+    "'Place [obj1] [relation] [obj2]' or 'Move ...' (also: put) with relation one of "
+    + "; ".join(f"{r}: {' / '.join(repr(p) for p in ps)}" for r, ps in RELATION_PHRASES.items())
+    + ". Case, articles, 'please' and end punctuation are free;"
+    " e.g. 'Place the red mug to the left of the bowl.'"
+)
+
+
+def _alternation(phrases) -> str:
+    """A regex alternative of the phrases, longest first (so "in front of" wins over "in")."""
+    return "|".join(re.escape(p) for p in sorted(phrases, key=len, reverse=True))
+
+
+_RELATION_OF = {p: r for r, ps in RELATION_PHRASES.items() for p in ps}
+_FETCH = re.compile(rf"(?:{_alternation(_FETCH_VERBS)})(?: (?P<target>.*))?")
+_PLACE = re.compile(rf"(?:{_alternation(_PLACE_VERBS)})(?: (?P<rest>.*))?")
+_RELATION = re.compile(rf"(?<!\S)(?:{_alternation(_RELATION_OF)})(?!\S)")
+_POLITE = re.compile(r"(?:please )?(?P<body>.*?)(?: please)?")
+
+
+@dataclass(frozen=True)
+class ParsedCommand:
+    """A parsed command: object phrases lower-case without articles ("shiny red mug").
+
+    ``goal`` and ``relation`` (one of the env's RELATIONS) are None exactly for fetch commands.
+    """
+
+    text: str
+    target: str
+    goal: str | None = None
+    relation: str | None = None
+
+    @property
+    def phrases(self) -> tuple[str, ...]:
+        """(target,) or (target, goal): what the text encoder embeds."""
+        return (self.target,) if self.goal is None else (self.target, self.goal)
+
+
+def _fail(text: str, reason: str) -> CommandError:
+    return CommandError(f"cannot parse command {text!r}: {reason}. Supported forms: {SUPPORTED_FORMS}")
+
+
+def _object_phrase(text: str, words: str, role: str) -> str:
+    tokens = words.split()
+    while tokens and tokens[0] in _ARTICLES:
+        tokens = tokens[1:]
+    if not tokens:
+        raise _fail(text, f"no {role} object named")
+    return " ".join(tokens)
+
+
+def parse_command(text: str) -> ParsedCommand:
+    """The target / goal phrases and relation of ``text``; raises CommandError for any other form."""
+    if not isinstance(text, str):
+        raise CommandError(f"a command must be a string, got {type(text).__name__}. Supported forms: {SUPPORTED_FORMS}")
+    cleaned = " ".join(re.sub(r"[.!?,;:\"]+", " ", text.lower()).split())   # single spaces from here on
+    body = _POLITE.fullmatch(cleaned).group("body")
+    if match := _FETCH.fullmatch(body):
+        target = _object_phrase(text, match.group("target") or "", "target")
+        if _RELATION.search(target):
+            raise _fail(text, "a fetch command names one object and no relation")
+        return ParsedCommand(text, target)
+    if match := _PLACE.fullmatch(body):
+        rest = match.group("rest") or ""
+        relation = _RELATION.search(rest)
+        if relation is None:
+            raise _fail(text, "no spatial relation between the two objects" if rest else "no target object named")
+        target = _object_phrase(text, rest[:relation.start()], "target")
+        goal = _object_phrase(text, rest[relation.end():], "goal")
+        if _RELATION.search(goal):
+            raise _fail(text, "a place command has exactly one relation")
+        return ParsedCommand(text, target, goal, _RELATION_OF[relation.group()])
+    raise _fail(text, "it starts with none of the supported verbs")
