@@ -7,5 +7,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from gymnasium.envs.registration import register  # noqa: E402
 
 register(id="defcorn/PickPlace-v0", entry_point="defcorn_env.tasks.pick_place:PickPlaceEnv")
+register(id="defcorn/MotionPlan-v0", entry_point="defcorn_env.tasks.motion:MotionPlanEnv")
 
 __version__ = "0.1.0"

@@ -77,7 +77,7 @@ def build_shape_pool(split: str = "train", max_library_shapes_per_category: int 
         for sid in library_shape_ids(cat, split)[:max_library_shapes_per_category]:
             a = build_object(ObjectSpec(cat, sid, split, 1.0, next(iter(COLOURS)), MATERIALS[0]))
             rows.append((f"{cat}/{sid}", 0, ci, a.mesh, a.parts, a.centroid, a.rep_points))
-    for name, mesh in _robot_meshes().items():
+    for name, mesh in robot_collision_meshes().items():
         parts = convex_parts(mesh)
         rows.append((name, 2 if name == "gripper" else 1, -1, mesh, parts, mesh.center_mass, representative_points(parts)))
     rng = np.random.default_rng(seed)
@@ -119,7 +119,7 @@ def _stack(rows) -> ShapePool:
 
 
 @functools.cache
-def _robot_meshes() -> dict[str, trimesh.Trimesh]:
+def robot_collision_meshes() -> dict[str, trimesh.Trimesh]:
     """The Panda's collision meshes as compiled by MuJoCo: "panda/link0".."panda/link7" in their
     body frames, and "gripper" (hand_col + both finger meshes, fingers open) in panda0_link7's frame."""
     import mujoco
