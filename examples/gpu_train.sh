@@ -42,7 +42,10 @@ elif [ "$stage" = estimator ]; then
       --workers "$workers" --minutes 2 --no-progress > "$out/logs/scenes.log" 2>&1
     wait
   fi
-  log "estimator training: def, nondm, detr3d side by side ($minutes min) + oriCORN accuracy"
+  log "estimator training: def, nondm, detr3d side by side ($minutes min) + oriCORN accuracy${CLIP_MINUTES:+ + CLIP}"
+  if [ -n "${CLIP_MINUTES:-}" ]; then  # the grounding CLIP trains beside them (examples/gpu_clip.sh)
+    CLIP_WORKERS=${CLIP_WORKERS:-8} bash examples/gpu_clip.sh "$out" "$CLIP_MINUTES" > "$out/logs/clip.log" 2>&1 &
+  fi
   for variant in def nondm detr3d; do
     python -m defcorn_agent.cli estimator --workdir "runs/$variant" --data runs/scenes --variant "$variant" \
       --model "$model" --oricorn-weights runs/oricorn/weights --minutes "$minutes" --no-progress \
@@ -54,6 +57,7 @@ elif [ "$stage" = estimator ]; then
     python -m defcorn_agent.cli estimator --workdir "runs/$variant" --export "runs/$variant/weights" \
       --data runs/scenes >> "$out/logs/train_$variant.log" 2>&1
   done
+  [ -d "$out/clip_run" ] && tar czf "$out/clip.tgz" -C "$out" clip_run && rm -r "$out/clip_run"
   log "collision benchmark, then DEF evaluation alone on the GPU (timed), then the baselines side by side"
   python benchmarks/collision.py --weights runs/oricorn/weights --pairs 4096 --out "$out/collision.json" \
     > "$out/logs/collision.log" 2>&1
