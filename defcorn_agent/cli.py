@@ -97,6 +97,7 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
+    p.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this budget runs out")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
@@ -110,7 +111,7 @@ def _eval_estimation(args) -> dict:
     refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps)
                  if args.refine_steps else None)
     return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes,
-                              refine_fn)
+                              refine_fn, minutes=args.minutes)
 
 
 def _eval_oricorn(args) -> dict:

@@ -61,8 +61,10 @@ def _best_set(result: Estimate) -> int:
 def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,
                        scenes: str | Path, num_samples: int = 1, max_scenes: int | None = None,
                        refine_fn: Callable[[dict, Estimate], tuple[Estimate, np.ndarray]] | None = None,
-                       num_points: int = 512, seed: int = 0, progress: bool = True) -> dict:
-    """The benchmark numbers over (up to ``max_scenes``) scenes of a folder.
+                       num_points: int = 512, seed: int = 0, progress: bool = True,
+                       minutes: float | None = None) -> dict:
+    """The benchmark numbers over (up to ``max_scenes``) scenes of a folder, stopping after the scene in
+    which ``minutes`` of wall time (compilation included) run out.
 
     refine_fn(record, estimate) -> (refined estimate, per-set scores (B,)): optional; the best-scoring set is used.
     Returns evaluate_scenes' numbers plus inference_s / refinement_s / total_s (mean per scene) and the
@@ -77,16 +79,18 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
     loader = ShardLoader(scenes, 1, shuffle=False, device_put=False)
     total = loader.num_items if max_scenes is None else min(max_scenes, loader.num_items)
     preds, confs, gts, cats, times = [], [], [], [], []
-    key = jax.random.PRNGKey(seed)
+    key, deadline = jax.random.PRNGKey(seed), time.perf_counter() + 60 * (minutes if minutes is not None else np.inf)
     for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
-        if i >= total:
+        if i >= total or time.perf_counter() > deadline:
             break
         record = {k: v[0] for k, v in batch.items()}
         args = (params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"])
         run = lambda: jax.block_until_ready(estimate(*args, config=config, key=jax.random.fold_in(key, i),  # noqa: E731
                                                      num_samples=num_samples))
-        if i == 0:
-            run()  # compile outside the timings
+        if i == 0:  # compile outside the timings
+            warm = run()
+            if refine_fn is not None:
+                jax.block_until_ready(refine_fn(record, warm))
         start = time.perf_counter()
         result = run()
         inference = time.perf_counter() - start
@@ -109,4 +113,5 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
     device = jax.devices()[0]
     return {**numbers, "inference_s": inference_s, "refinement_s": refinement_s,
             "total_s": inference_s + refinement_s, "num_samples": num_samples, "variant": config.variant,
+            "num_scenes_timed": len(times),
             "device": f"{device.platform}:{device.device_kind}", "paper": PAPER, "targets": TARGETS}
