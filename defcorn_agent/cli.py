@@ -3,6 +3,8 @@
     defcorn-train oricorn --workdir runs/oricorn --minutes 8       # resumes from runs/oricorn/checkpoint
     defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
     defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
+    defcorn-train clip --workdir runs/clip --data data/clip.npz --eval-data data/clip_test.npz --render 2000 --workers 8
+    defcorn-train clip --workdir runs/clip --export assets/clip          # open_clip local-dir folder
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
     defcorn-eval  estimation --weights runs/def/weights --data data/scenes_test [--samples 32]
     defcorn-eval  grounding [--clip assets/clip] [--weights assets/oricorn] [--scenes 20]
@@ -61,6 +63,39 @@ def _train_estimator(args) -> dict:
     train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every)
     return train_estimator(args.workdir, args.data, args.minutes, args.steps, config, train, args.oricorn_weights,
                            progress=not args.no_progress)
+
+
+def _clip_train_parser(sub) -> None:
+    p = sub.add_parser("clip", help="train the grounding CLIP on object crops and views rendered by the env")
+    _run_arguments(p, batch_size=256)
+    p.add_argument("--data", type=Path, required=True, help="a clip_data .npz of TRAIN-split renders")
+    p.add_argument("--eval-data", type=Path, default=None, help="a clip_data .npz of TEST-split renders")
+    p.add_argument("--render", type=int, default=None, metavar="SCENES",
+                   help="first render SCENES train scenes into --data (and SCENES // 4 test ones into --eval-data)")
+    p.add_argument("--workers", type=int, default=1, help="rendering processes for --render")
+    p.add_argument("--view-batch", type=int, default=32, help="whole views per step (region loss)")
+    p.add_argument("--eval-every", type=int, default=1000)
+
+
+def _train_clip(args) -> dict:
+    from defcorn_agent.grounding import clip
+    from defcorn_agent.grounding.clip_data import ClipDataConfig, generate_clip_data, save_clip_data
+    from defcorn_agent.grounding.train_clip import ClipTrainConfig, export_clip, train_clip
+
+    if args.export:
+        return {"exported": str(export_clip(args.workdir, args.export))}
+    if args.render:
+        targets = [(args.data, ClipDataConfig(), args.render, args.seed)]
+        if args.eval_data:
+            targets.append((args.eval_data, ClipDataConfig(split="test"), max(1, args.render // 4), args.seed + 1))
+        for path, data_config, scenes, seed in targets:
+            save_clip_data(path, generate_clip_data(data_config, scenes=scenes, workers=args.workers, seed=seed,
+                                                    progress=not args.no_progress), data_config)
+    config = ClipTrainConfig(batch_size=args.batch_size, view_batch=args.view_batch, seed=args.seed,
+                             log_every=args.log_every, eval_every=args.eval_every)
+    model_cfg = clip.small_model_cfg() if args.model == "small" else clip.default_model_cfg()
+    return train_clip(args.workdir, args.minutes, args.steps, config, model_cfg, data=args.data,
+                      eval_data=args.eval_data, progress=not args.no_progress)
 
 
 def _eval_parser(sub) -> None:
@@ -159,7 +194,8 @@ def _run(prog: str, commands: dict, argv: list[str] | None) -> int:
 
 def train_main(argv: list[str] | None = None) -> int:
     return _run("defcorn-train", {"oricorn": (_train_parser, _train_oricorn),
-                                  "estimator": (_estimator_train_parser, _train_estimator)}, argv)
+                                  "estimator": (_estimator_train_parser, _train_estimator),
+                                  "clip": (_clip_train_parser, _train_clip)}, argv)
 
 
 def eval_main(argv: list[str] | None = None) -> int:

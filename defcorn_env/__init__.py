@@ -8,5 +8,6 @@ from gymnasium.envs.registration import register  # noqa: E402
 
 register(id="defcorn/PickPlace-v0", entry_point="defcorn_env.tasks.pick_place:PickPlaceEnv")
 register(id="defcorn/MotionPlan-v0", entry_point="defcorn_env.tasks.motion:MotionPlanEnv")
+register(id="defcorn/Grasp-v0", entry_point="defcorn_env.tasks.grasp:GraspEnv")
 
 __version__ = "0.1.0"
