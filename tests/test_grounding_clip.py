@@ -170,6 +170,18 @@ def test_short_cpu_training_lowers_the_loss_and_resumes(scenes, tmp_path):
         tc.train_clip(tmp_path, 5.0, 50, config, clip.small_model_cfg(), data=train, progress=False)
 
 
+def test_train_command_renders_trains_and_exports(tmp_path, capsys):
+    from defcorn_agent import cli
+
+    run = ["clip", "--workdir", str(tmp_path / "run"), "--data", str(tmp_path / "train.npz")]
+    assert cli.train_main([*run, "--eval-data", str(tmp_path / "test.npz"), "--render", "4", "--model", "small",
+                           "--steps", "2", "--batch-size", "8", "--view-batch", "2", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["step"] == 2
+    assert (tmp_path / "train.npz").exists() and (tmp_path / "test.npz").exists()
+    assert cli.train_main([*run, "--export", str(tmp_path / "exported")]) == 0
+    assert clip.load_clip(tmp_path / "exported").encode_text(["a red mug"]).shape[0] == 1
+
+
 @pytest.mark.skipif(not (clip.SHIPPED_MODEL / clip.CONFIG_FILE).exists(), reason="no shipped CLIP model yet")
 def test_the_shipped_model_loads_offline():
     model = clip.load_clip()

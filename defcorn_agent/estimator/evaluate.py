@@ -81,7 +81,7 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
     preds, confs, gts, cats, times = [], [], [], [], []
     key, deadline = jax.random.PRNGKey(seed), time.perf_counter() + 60 * (minutes if minutes is not None else np.inf)
     for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
-        if i >= total or time.perf_counter() > deadline:
+        if i >= total or (i and time.perf_counter() > deadline):
             break
         record = {k: v[0] for k, v in batch.items()}
         args = (params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"])
