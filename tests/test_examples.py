@@ -1,4 +1,4 @@
-"""The README's main command (until the agent lands): the contact-sheet example."""
+"""The examples: contact sheet (the README's main command until the agent lands), estimation and grounding pictures."""
 import defcorn_env  # noqa: F401
 
 import importlib.util
@@ -27,5 +27,14 @@ def test_estimate_scene_example_draws_every_sample(tmp_path):
     spec.loader.exec_module(module)
     out = module.main(["--untrained", "--size", "16", "28", "--samples", "2", "--threshold", "0",
                        "--out", str(tmp_path / "estimate.png")])
+    with Image.open(out) as im:
+        assert im.width > 300 and im.height > 200
+
+
+def test_ground_command_example_draws_the_score_maps(tmp_path):
+    spec = importlib.util.spec_from_file_location("ground_command_example", EXAMPLE.with_name("ground_command.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = module.main(["--untrained", "--threshold", "0", "--size", "32", "56", "--out", str(tmp_path / "g.png")])
     with Image.open(out) as im:
         assert im.width > 300 and im.height > 200
