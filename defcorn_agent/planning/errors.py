@@ -1,0 +1,25 @@
+"""Typed exceptions raised by the planners on bad input or when no plan exists."""
+
+
+class PlanningError(Exception):
+    """Base class of every error defcorn_agent.planning raises on purpose."""
+
+
+class PlanningInputError(PlanningError, ValueError):
+    """An argument has the wrong shape, is non-finite, or leaves the joint limits."""
+
+
+class IKError(PlanningError):
+    """Inverse kinematics did not reach a target pose within tolerance (unreachable or blocked)."""
+
+
+class NoPathError(PlanningError):
+    """The motion planner found no collision-free path within its budget."""
+
+
+class NoGraspError(PlanningError):
+    """No sampled grasp is collision-free, antipodal and reachable."""
+
+
+class NoPlacementError(PlanningError):
+    """No sampled placement satisfies the relation and is collision-free."""

@@ -1,0 +1,265 @@
+"""The planning benchmarks: ``defcorn-eval motion`` (MotionPlan-v0) and ``defcorn-eval grasp`` (Grasp-v0).
+
+Per scene the planner sees oriCORN states from oracle perception (f_enc of the true surface clouds,
+H = 1) and, given estimator weights, from DEF (top-H of B diffusion sample sets by mean
+confidence); static boxes come from the observation. Motion: RRT-Connect + shortcutting with the
+latent checker, scored by the env on the true geometry at 200 nodes (success, nodes in collision,
+max penetration); the DEF-oriON checker (f_occ surface points) plans on the first
+``--orion-scenes`` scenes with oracle states, for the time comparison. Grasp: the antipodal grasp
+planner, a motion plan to the pre-grasp, then the env executes approach + close and the 50 cm lift.
+Collisions count above a logit of ``threshold`` (default -1: with the shipped, undertrained weights
+this margin raised oracle motion success from 0.6 to 0.7 on 10 scenes, 0.9 with the endpoint escape).
+Times are wall-clock per stage on the default device, the first scene (compilation) left out.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import gymnasium as gym
+import jax
+import numpy as np
+
+from defcorn_agent.oricorn.config import OricornConfig
+from defcorn_agent.oricorn.state import ObjectState
+from defcorn_agent.planning.collision import CollisionChecker, make_obstacles
+from defcorn_agent.planning.errors import PlanningError
+from defcorn_agent.planning.grasp import GraspConfig, plan_grasp
+from defcorn_agent.planning.ik import PandaIK
+from defcorn_agent.planning.latent_robot import build_latent_robot
+from defcorn_agent.planning.motion import MotionConfig, plan_motion
+from defcorn_agent.planning.orion import OrionChecker
+from defcorn_agent.planning.scene import oracle_states, split_boxes, state_radius, true_objects
+from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
+from defcorn_env.tasks.motion import MAX_BOXES, OBS_BOXES, OBS_GOAL_QPOS
+
+PAPER = {"motion": {"success": 0.900, "total_s": 2.6, "orion_success": 0.735, "orion_total_s": 154.0},
+         "grasp": {"success": 0.892, "total_s": 0.604}}
+TARGETS = {"motion": {"success": 0.95, "total_s_gpu": 0.5}, "grasp": {"success": 0.90, "total_s_gpu": 0.2}}
+MAX_SLOTS = 16  # object slots of the obstacle sets: the estimator's N, and >= any scene's objects
+MAX_SOLIDS = MAX_BOXES + 1  # the boxes and the floor
+
+
+@dataclass(frozen=True)
+class SceneStates:
+    """What a planner knows of the objects: states (H, K), radii (H, K), mask (H, K), and the time it took."""
+
+    states: ObjectState
+    radius: np.ndarray
+    mask: np.ndarray
+    seconds: float
+
+
+StatesFn = Callable[[dict, dict], SceneStates]  # (observation, info) -> SceneStates
+
+
+def oracle_fn(params, config: OricornConfig) -> StatesFn:
+    """Oracle perception: f_enc of the true surface clouds (H = 1), radii from the meshes."""
+    def states_fn(obs: dict, info: dict) -> SceneStates:
+        start = time.perf_counter()
+        objects = true_objects(info["object_specs"], info["object_poses"])
+        states = jax.block_until_ready(oracle_states(params, config, objects))
+        return SceneStates(jax.tree.map(lambda x: x[None], states), objects.radius[None],
+                           np.ones((1, len(objects.radius)), bool), time.perf_counter() - start)
+    return states_fn
+
+
+def estimator_fn(weights: str | Path, hypotheses: int = 2, samples: int = 32, seed: int = 0) -> StatesFn:
+    """DEF's estimate from the observation's images: the top-``hypotheses`` of ``samples`` sample sets."""
+    from defcorn_agent.estimator.diffusion import estimate
+    from defcorn_agent.estimator.train import load_estimator
+
+    params, config, _ = load_estimator(weights)
+    calls = [0]
+
+    def states_fn(obs: dict, info: dict) -> SceneStates:
+        start = time.perf_counter()
+        calls[0] += 1
+        result = jax.block_until_ready(estimate(params, obs["images"], obs["intrinsics"], obs["extrinsics"],
+                                                config=config, key=jax.random.PRNGKey(seed + calls[0]),
+                                                num_samples=samples))
+        keep, conf = np.asarray(result.keep), np.asarray(result.confidence)
+        rank = np.argsort(-(conf * keep).sum(1) / np.maximum(keep.sum(1), 1))[:hypotheses]
+        states = jax.tree.map(lambda x: x[rank], result.states)
+        return SceneStates(states, state_radius(states), keep[rank], time.perf_counter() - start)
+
+    states_fn.image_size = config.image_size
+    return states_fn
+
+
+def _obstacles(scene: SceneStates, boxes: np.ndarray):
+    centres, halves = split_boxes(boxes)
+    return make_obstacles(scene.states, scene.radius, scene.mask, centres, halves, max_objects=MAX_SLOTS,
+                          max_solids=MAX_SOLIDS)
+
+
+def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
+    """Success rate and means over scenes; time means leave out the first scene (compilation)."""
+    timed = rows[1:] or rows
+    out = {"scenes": len(rows), "success": float(np.mean([r["success"] for r in rows])) if rows else float("nan")}
+    for key in keys:
+        vals = [r[key] for r in (timed if key.endswith("_s") else rows) if r.get(key) is not None]
+        out[key] = float(np.mean(vals)) if vals else None
+    failures: dict[str, int] = {}
+    for r in rows:
+        if r.get("failure"):
+            failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    out["failures"] = failures
+    return out
+
+
+def _motion_row(env, checker, scene: SceneStates, motion: MotionConfig, obs: dict) -> dict:
+    row = {"perception_s": scene.seconds}
+    try:
+        plan = plan_motion(checker, obs["qpos"][:7], obs[OBS_GOAL_QPOS], motion)
+    except PlanningError as exc:
+        return {**row, "success": False, "failure": type(exc).__name__, "plan_s": None}
+    report = env.check_path(plan.action())
+    return {**row, "success": report.success, "failure": None if report.success else "collision or goal",
+            "nodes_in_collision": report.nodes_in_collision, "max_penetration_m": report.max_penetration,
+            "search_s": plan.search_seconds, "shortcut_s": plan.shortcut_seconds, "plan_s": plan.seconds,
+            "total_s": scene.seconds + plan.seconds, "checked": plan.checked, "waypoints": len(plan.path),
+            "escaped": float(any(plan.escaped))}
+
+
+MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception_s", "search_s", "shortcut_s", "plan_s",
+               "total_s", "checked", "waypoints", "setup_s")
+
+
+def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
+                    motion: MotionConfig = MotionConfig(), threshold: float = -1.0, orion_scenes: int = 5,
+                    image_size: tuple[int, int] = (64, 112), progress: bool = True) -> dict:
+    """MotionPlan-v0 over ``scenes`` seeds: oracle, estimated (with ``estimate``) and DEF-oriON rows."""
+    from tqdm import tqdm
+
+    env = gym.make("defcorn/MotionPlan-v0", height=image_size[0], width=image_size[1]).unwrapped
+    latent = build_latent_robot(params, config)
+    oracle = oracle_fn(params, config)
+    rows: dict[str, list[dict]] = {"oracle": [], "estimated": [], "orion": []}
+    for i in tqdm(range(scenes), desc="motion", disable=not progress):
+        obs, info = env.reset(seed=seed + i)
+        robot_here = latent.at(env.scene.robot_base)
+        truth = oracle(obs, info)
+        sources = [("oracle", truth)] + ([("estimated", estimate(obs, info))] if estimate is not None else [])
+        for name, scene in sources:
+            checker = CollisionChecker(params, config, robot_here, _obstacles(scene, obs[OBS_BOXES]), threshold)
+            rows[name].append(_motion_row(env, checker, scene, motion, obs))
+        if i < orion_scenes:
+            start = time.perf_counter()
+            checker = OrionChecker(params, config, robot_here, _obstacles(truth, obs[OBS_BOXES]))
+            row = _motion_row(env, checker, replace(truth, seconds=time.perf_counter() - start), motion, obs)
+            row["setup_s"] = row.pop("perception_s")
+            rows["orion"].append(row)
+    env.close()
+    return {"task": "motion", "seed": seed, **{k: _summary(v, MOTION_KEYS) for k, v in rows.items() if v},
+            "device": _device(), "motion_config": motion.__dict__, "paper": PAPER["motion"],
+            "targets": TARGETS["motion"]}
+
+
+def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConfig, motion: MotionConfig,
+               threshold: float, obs: dict) -> dict:
+    row = {"perception_s": scene.seconds}
+    # The target is, in each hypothesis, the kept state nearest to the given target position (the paper's rule).
+    dist = np.where(scene.mask, np.linalg.norm(np.asarray(scene.states.c) - obs[OBS_TARGET_POSITION], axis=-1), np.inf)
+    k = np.argmin(dist, axis=1)                                                            # (H,)
+    obstacles = _obstacles(scene, obs[OBS_BOXES])
+    ik = PandaIK(env.scene.robot_base)
+    q0 = obs["qpos"][:7].astype(np.float64)
+    start = time.perf_counter()
+    try:
+        radius = float(scene.radius[np.arange(len(k)), k].max())
+        checker = CollisionChecker(params, config, latent, obstacles, threshold)
+        approach = checker if grasp.target_check == "col" else CollisionChecker(
+            params, config, latent, obstacles.without(k), threshold)
+        chosen = plan_grasp(params, config, latent, obstacles, k, radius, ik, q0, grasp, approach)
+        row["grasp_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        reach = plan_motion(checker, q0, chosen.configurations["pregrasp"], motion)
+        row["motion_s"] = time.perf_counter() - start
+    except PlanningError as exc:
+        return {**row, "success": False, "failure": type(exc).__name__}
+    path = np.concatenate([reach.action(), chosen.configurations["grasp"][None]])
+    if len(path) > env.config.max_waypoints:
+        return {**row, "success": False, "failure": "path too long"}
+    _, _, _, _, info = env.step({"path": path, "gripper": 1})
+    closed_on_target = bool(info["held"])
+    _, reward, _, _, info = env.step({"path": chosen.configurations["lift"][None], "gripper": 1})
+    failure = None if reward else ("missed" if not closed_on_target else "dropped" if not info["held"] else "low")
+    return {**row, "success": bool(reward), "failure": failure, "held_after_close": float(closed_on_target),
+            "score": chosen.score, "total_s": scene.seconds + row["grasp_s"] + row["motion_s"],
+            "plan_s": row["grasp_s"] + row["motion_s"]}
+
+
+GRASP_KEYS = ("score", "held_after_close", "perception_s", "grasp_s", "motion_s", "plan_s", "total_s")
+
+
+def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
+                   grasp: GraspConfig = GraspConfig(), motion: MotionConfig = MotionConfig(), threshold: float = -1.0,
+                   image_size: tuple[int, int] = (64, 112), progress: bool = True) -> dict:
+    """Grasp-v0 over ``scenes`` seeds with oracle (and, with ``estimate``, estimated) states."""
+    from tqdm import tqdm
+
+    grasp = replace(grasp, lift=max(grasp.lift, 0.55))  # the env wants the target 50 cm up
+    env = gym.make("defcorn/Grasp-v0", height=image_size[0], width=image_size[1]).unwrapped
+    latent = build_latent_robot(params, config)
+    oracle = oracle_fn(params, config)
+    rows: dict[str, list[dict]] = {"oracle": [], "estimated": []}
+    for i in tqdm(range(scenes), desc="grasp", disable=not progress):
+        for name, fn in [("oracle", oracle)] + ([("estimated", estimate)] if estimate is not None else []):
+            obs, info = env.reset(seed=seed + i)
+            rows[name].append(_grasp_row(env, params, config, latent.at(env.scene.robot_base), fn(obs, info), grasp,
+                                         motion, threshold, obs))
+    env.close()
+    return {"task": "grasp", "seed": seed, **{k: _summary(v, GRASP_KEYS) for k, v in rows.items() if v},
+            "device": _device(), "grasp_config": grasp.__dict__, "paper": PAPER["grasp"], "targets": TARGETS["grasp"]}
+
+
+def _device() -> str:
+    device = jax.devices()[0]
+    return f"{device.platform}:{device.device_kind}"
+
+
+def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
+    """The options of ``defcorn-eval motion`` (task "motion") or ``defcorn-eval grasp`` (task "grasp")."""
+    if task not in ("motion", "grasp"):
+        raise ValueError(f"task must be 'motion' or 'grasp', got {task!r}")
+    parser.set_defaults(planning_task=task)
+    parser.add_argument("--weights", type=Path, default=None, help="oriCORN weights (default: the shipped ones)")
+    parser.add_argument("--estimator", type=Path, default=None, help="estimator weights: also plan on DEF's estimates")
+    parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0, help="first scene seed")
+    parser.add_argument("--hypotheses", type=int, default=2, help="H: top sample sets the plan must be free in")
+    parser.add_argument("--samples", type=int, default=32, help="B: diffusion sample sets")
+    parser.add_argument("--threshold", type=float, default=-1.0,
+                        help="collision logit threshold (< 0: more cautious; -1 did best with the shipped weights)")
+    parser.add_argument("--resolution", type=float, default=MotionConfig.resolution, help="edge check step (rad)")
+    parser.add_argument("--max-seconds", type=float, default=MotionConfig.max_seconds, help="planning budget per plan")
+    parser.add_argument("--size", type=int, nargs=2, default=(64, 112), metavar=("H", "W"),
+                        help="camera image size (the estimator's, when one is given)")
+    if task == "motion":
+        parser.add_argument("--orion-scenes", type=int, default=5, help="scenes also planned with DEF-oriON (slow)")
+    else:
+        parser.add_argument("--grasp-samples", type=int, default=GraspConfig.num_samples)
+        parser.add_argument("--target-check", choices=("col", "occ"), default=GraspConfig.target_check,
+                            help="keep the open gripper off the target by f_col (paper) or by f_occ probes")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """``defcorn-eval motion`` / ``defcorn-eval grasp``: the benchmark numbers as a dict."""
+    from defcorn_agent.oricorn.weights import load_weights
+
+    params, config, _ = load_weights(args.weights)
+    estimate = estimator_fn(args.estimator, args.hypotheses, args.samples, args.seed) if args.estimator else None
+    size = tuple(estimate.image_size) if estimate is not None else tuple(args.size)
+    motion = replace(MotionConfig(), resolution=args.resolution, max_seconds=args.max_seconds, seed=args.seed)
+    common = dict(scenes=args.scenes, seed=args.seed, estimate=estimate, motion=motion, threshold=args.threshold,
+                  image_size=size, progress=not args.no_progress)
+    if args.planning_task == "motion":
+        return evaluate_motion(params, config, orion_scenes=args.orion_scenes, **common)
+    grasp = replace(GraspConfig(), num_samples=args.grasp_samples, target_check=args.target_check, seed=args.seed)
+    return evaluate_grasp(params, config, grasp=grasp, **common)

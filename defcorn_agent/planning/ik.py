@@ -1,0 +1,143 @@
+"""Inverse kinematics of the Panda with mink (differential IK on the MuJoCo model, joint limits on).
+
+A target is a 4x4 world pose of a frame: the hand body ``panda0_link7`` (the frame grasps are
+planned in) or the ``end_effector`` site. ``solve`` iterates mink's QP until the frame is within
+tolerance, restarting from perturbed seeds when it stalls; a target it cannot reach raises
+``IKError`` with the residual -- nothing is silently approximated. ``grasp_configurations`` and
+``place_configurations`` chain the stages of a pick (pre-grasp, grasp, lift) or a place
+(pre-place, place, retreat), each warm-started from the previous one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mink
+import numpy as np
+
+from defcorn_agent.planning.errors import IKError, PlanningInputError
+from defcorn_env import robot
+
+HAND_FRAME = (robot.HAND_BODY, "body")
+SITE_FRAME = (robot.EE_SITE, "site")
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Solver settings (metres, radians)."""
+
+    dt: float = 0.1
+    max_iters: int = 200
+    position_tolerance: float = 2e-3
+    orientation_tolerance: float = 1e-2
+    posture_cost: float = 1e-3  # pull towards the seed: short, natural joint motions
+    damping: float = 1e-4
+    restarts: int = 8  # extra tries from seeds perturbed by restart_noise (rad)
+    restart_noise: float = 1.5
+    seed: int = 0
+
+
+def pose(rotation, position) -> np.ndarray:
+    """(4, 4) from rotation (3, 3) and position (3,)."""
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, position
+    return out
+
+
+class PandaIK:
+    """IK of ``frame`` (name, "body" | "site") of a Panda whose base stands at ``base_pos`` (3,)."""
+
+    def __init__(self, base_pos=(0.0, 0.0, 0.0), config: IKConfig | None = None, frame: tuple[str, str] = HAND_FRAME):
+        spec = robot.panda_spec()
+        spec.body(robot.BASE_BODY).pos = tuple(float(v) for v in base_pos)
+        self.model = spec.compile()
+        self.config = config or IKConfig()
+        self.frame = frame
+        self.configuration = mink.Configuration(self.model)
+        self.limits = [mink.ConfigurationLimit(self.model)]
+        self.joint_ranges = robot.arm_joint_ranges()
+        self._rng = np.random.default_rng(self.config.seed)
+
+    def fk(self, q) -> np.ndarray:
+        """(4, 4) world pose of the frame at arm joints q (7,)."""
+        self.configuration.update(self._full(q))
+        return self.configuration.get_transform_frame_to_world(*self.frame).as_matrix()
+
+    def _full(self, q) -> np.ndarray:
+        q = np.asarray(q, np.float64).reshape(-1)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise PlanningInputError(f"arm configuration must be 7 finite numbers, got {q}")
+        return np.concatenate([q, [robot.FINGER_OPEN] * 2])
+
+    def errors(self, target: np.ndarray) -> tuple[float, float]:
+        """Position (m) and orientation (rad) error of the current solver state to ``target`` (4, 4)."""
+        now = self.configuration.get_transform_frame_to_world(*self.frame).as_matrix()
+        rel = now[:3, :3].T @ target[:3, :3]
+        angle = float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1.0, 1.0)))
+        return float(np.linalg.norm(now[:3, 3] - target[:3, 3])), angle
+
+    def _attempt(self, target: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, float, float]:
+        cfg = self.config
+        self.configuration.update(self._full(seed))
+        task = mink.FrameTask(*self.frame, position_cost=1.0, orientation_cost=1.0)
+        task.set_target(mink.SE3.from_matrix(target))
+        posture = mink.PostureTask(self.model, cost=cfg.posture_cost)
+        posture.set_target(self._full(seed))
+        for _ in range(cfg.max_iters):
+            velocity = mink.solve_ik(self.configuration, [task, posture], cfg.dt, "daqp", damping=cfg.damping,
+                                     limits=self.limits)
+            self.configuration.integrate_inplace(velocity, cfg.dt)
+            pos_err, rot_err = self.errors(target)
+            if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
+                break
+        return self.configuration.q[:7].copy(), pos_err, rot_err
+
+    def solve(self, target, q_init, stage: str = "target") -> np.ndarray:
+        """Arm joints (7,) within the joint limits putting the frame at ``target`` (4, 4).
+
+        Raises IKError (naming ``stage``) when neither the seed ``q_init`` (7,) nor the restarts reach it.
+        """
+        target = np.asarray(target, np.float64)
+        if target.shape != (4, 4) or not np.all(np.isfinite(target)):
+            raise PlanningInputError(f"{stage}: target must be a finite 4x4 pose")
+        cfg = self.config
+        lo, hi = self.joint_ranges[:, 0], self.joint_ranges[:, 1]
+        seed = np.clip(np.asarray(q_init, np.float64), lo, hi)
+        best = (np.inf, np.inf)
+        for attempt in range(cfg.restarts + 1):
+            start = seed if attempt == 0 else np.clip(seed + self._rng.normal(0, cfg.restart_noise, 7), lo, hi)
+            q, pos_err, rot_err = self._attempt(target, start)
+            if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
+                if np.any(q < lo - 1e-6) or np.any(q > hi + 1e-6):
+                    raise IKError(f"{stage}: solution leaves the joint limits")  # mink's limits forbid this
+                return np.clip(q, lo, hi)
+            best = min(best, (pos_err, rot_err))
+        raise IKError(f"{stage}: unreachable, best residual {best[0] * 1000:.1f} mm / {np.degrees(best[1]):.1f} deg "
+                      f"after {cfg.restarts + 1} tries")
+
+
+def _shift(target: np.ndarray, offset) -> np.ndarray:
+    out = target.copy()
+    out[:3, 3] += offset
+    return out
+
+
+def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10) -> dict:
+    """Pre-grasp (backed off ``approach`` m along the gripper's -z), grasp, lift (``lift`` m up in the world).
+
+    Returns {"pregrasp", "grasp", "lift"} -> (7,); raises IKError naming the first unreachable stage.
+    """
+    grasp_pose = np.asarray(grasp_pose, np.float64)
+    pre = _shift(grasp_pose, -approach * grasp_pose[:3, 2])
+    q_pre = ik.solve(pre, q_start, "pregrasp")
+    q_grasp = ik.solve(grasp_pose, q_pre, "grasp")
+    return {"pregrasp": q_pre, "grasp": q_grasp, "lift": ik.solve(_shift(grasp_pose, (0, 0, lift)), q_grasp, "lift")}
+
+
+def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10) -> dict:
+    """Pre-place (``approach`` m above), place, retreat (backed off along the gripper's -z) -> (7,) each."""
+    place_pose = np.asarray(place_pose, np.float64)
+    q_pre = ik.solve(_shift(place_pose, (0, 0, approach)), q_start, "preplace")
+    q_place = ik.solve(place_pose, q_pre, "place")
+    retreat = _shift(place_pose, -approach * place_pose[:3, 2])
+    return {"preplace": q_pre, "place": q_place, "retreat": ik.solve(retreat, q_place, "retreat")}
+

@@ -1,0 +1,173 @@
+"""Placements of a held object that satisfy a spatial relation to a goal object, from oriCORN states only.
+
+Extents come from f_plane: the object reaches the half-space {(x - c) . d > h} for h below its
+support value along d, so a sweep of h finds the extent along each world axis (an AABB, the union
+over hypotheses). Candidate poses -- the held object turned about its centroid by a yaw and moved --
+are drawn where the relation wants them (beside the goal at a small gap, on its top, or dropped
+into its opening), kept when the relation holds on the estimated boxes (the task's own predicate)
+and when the moved state ``transform``-ed there is free of every other object (f_col) and of the
+static solids (f_plane), in every hypothesis. The hand follows the object rigidly:
+``candidate.hand_pose(grasp_hand)`` gives the place pose for IK.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from defcorn_agent.oricorn.config import OricornConfig
+from defcorn_agent.oricorn.model import plane
+from defcorn_agent.oricorn.state import ObjectState
+from defcorn_agent.planning.collision import Obstacles, pair_logits, sphere_bounds, worst_logit
+from defcorn_agent.planning.errors import NoPlacementError, PlanningInputError
+from defcorn_env.tasks.commands import RELATIONS
+from defcorn_env.tasks.predicates import Placement, relation_direction, relation_holds
+
+AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32)
+
+
+@dataclass(frozen=True)
+class PlaceConfig:
+    """Sampling settings (metres, radians)."""
+
+    num_candidates: int = 256
+    num_yaws: int = 8  # yaws of the held object, uniform in [-pi, pi)
+    gap: tuple[float, float] = (0.02, 0.07)  # lateral clearance between footprints
+    perp_ratio: float = 0.3  # lateral candidates stray across the relation direction by up to this x along
+    drop: float = 0.005  # release height above the support (or the goal's top / floor)
+    inside_levels: int = 6  # release heights tried inside the goal, from its floor to just below its rim
+    extent_steps: int = 48
+    collision_threshold: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PlacementCandidate:
+    """A placement: the world motion (4, 4) that takes the held object there, and its collision margin."""
+
+    motion: np.ndarray
+    margin: float  # -(largest collision logit): larger is safer
+
+    def hand_pose(self, grasp_hand: np.ndarray) -> np.ndarray:
+        """The hand pose (4, 4) at the placement for a hand holding the object at ``grasp_hand`` (4, 4)."""
+        return self.motion @ np.asarray(grasp_hand, np.float64)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "steps"))
+def axis_extents(params, config: OricornConfig, states: ObjectState, radius, steps: int) -> jax.Array:
+    """Extent of each state (leading (N,)) along the 6 world half-axes from its centroid (N, 6), by
+    sweeping f_plane's half-space {(x - c) . d > h} over h in [0, radius]."""
+    hs = jnp.linspace(0.0, 1.0, steps) * radius
+    def one(s):
+        reach = jax.vmap(lambda d: jax.vmap(lambda h: plane(params, s, s.c + h * d, -d, config))(hs))(jnp.asarray(AXES))
+        first_free = jnp.argmax(reach <= 0, axis=-1)                       # (6,), 0 if never reaching
+        return jnp.where(jnp.all(reach > 0, axis=-1), radius, hs[first_free])
+    return jax.vmap(one)(states)
+
+
+def _placement(centroid: np.ndarray, ext: np.ndarray) -> Placement:
+    """Placement of an object with centroid (3,) and half-axis extents (6,) = (+x, -x, +y, -y, +z, -z)."""
+    lo = centroid - ext[[1, 3, 5]]
+    hi = centroid + ext[[0, 2, 4]]
+    return Placement(lo, hi, centroid, "object")
+
+
+def _yaw(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def sample_candidates(relation: str, held_ext: np.ndarray, goal: Placement, support_height: float, forward,
+                      place: PlaceConfig, rng: np.random.Generator):
+    """Where the relation wants the held object: yaw indices (n,), centroids (n, 3) and their extents (n, 6).
+
+    ``held_ext`` (Y, 6): the held object's half-axis extents (+x, -x, +y, -y, +z, -z) at each yaw;
+    ``goal``: the goal's (estimated) box. Lateral: beside the goal along the relation direction at a
+    gap in ``place.gap``, straying across by up to ``perp_ratio``; up: centred over the goal's box,
+    resting on its top; inside: centroid over the goal's, released at one of ``inside_levels``
+    heights from the goal's floor to just below its rim.
+    """
+    n = place.num_candidates
+    k = rng.integers(len(held_ext), size=n)
+    ext = held_ext[k]
+    box_offset = 0.5 * np.stack([ext[:, 0] - ext[:, 1], ext[:, 2] - ext[:, 3]], 1)   # AABB centre - c, in xy
+    if relation in ("inside", "up"):
+        jitter = rng.uniform(-1, 1, (n, 2)) * 0.2 * np.min(goal.half_xy)
+        xy = (goal.centroid[:2] if relation == "inside" else goal.centre_xy - box_offset) + jitter
+        if relation == "up":
+            bottom = np.full(n, goal.top + place.drop)
+        else:
+            levels = np.linspace(goal.bottom + place.drop, goal.top - place.drop, place.inside_levels)
+            bottom = levels[rng.integers(len(levels), size=n)]
+    else:
+        d = relation_direction(relation, np.asarray(forward, np.float64))
+        across = np.array([-d[1], d[0]])
+        reach = (np.hypot(0.5 * (ext[:, 0] + ext[:, 1]) * d[0], 0.5 * (ext[:, 2] + ext[:, 3]) * d[1])
+                 + np.hypot(goal.half_xy[0] * d[0], goal.half_xy[1] * d[1]) + rng.uniform(*place.gap, n))
+        perp = rng.uniform(-1, 1, (n, 1)) * place.perp_ratio * reach[:, None] * across
+        xy = goal.centre_xy + reach[:, None] * d + perp - box_offset
+        bottom = np.full(n, support_height + place.drop)
+    return k, np.concatenate([xy, (bottom + ext[:, 5])[:, None]], axis=1), ext
+
+
+def plan_placements(params, config: OricornConfig, held: ObjectState, held_radius: float, goal: ObjectState,
+                    goal_radius: float, relation: str, support_height: float, obstacles: Obstacles,
+                    forward=(1.0, 0.0), place: PlaceConfig | None = None) -> list[PlacementCandidate]:
+    """Collision-free placements of ``held`` (hypotheses (H,)) in ``relation`` to ``goal`` (H,), best first.
+
+    ``obstacles``: every object except the held one (the goal among them) and the static solids;
+    ``support_height``: the z of the surface the goal stands on. Raises NoPlacementError.
+    """
+    place = place or PlaceConfig()
+    if relation not in RELATIONS:
+        raise PlanningInputError(f"unknown relation {relation!r}; expected one of {RELATIONS}")
+    if held.c.ndim != 2 or goal.c.ndim != 2:
+        raise PlanningInputError("held and goal states need a leading hypothesis axis (H,)")
+    rng = np.random.default_rng(place.seed)
+    forward = np.asarray(forward, np.float64)
+    c_held = np.asarray(held.c).mean(0)
+    yaws = np.linspace(-np.pi, np.pi, place.num_yaws, endpoint=False)
+    rotations = np.stack([_yaw(t) for t in yaws])
+    turned = jax.vmap(lambda r: held.transform(jnp.asarray(r, jnp.float32),
+                                               jnp.asarray(c_held - r @ c_held, jnp.float32)))(rotations)
+    h = held.c.shape[0]
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), turned)
+    held_ext = np.asarray(axis_extents(params, config, flat, held_radius, place.extent_steps))
+    held_ext = held_ext.reshape(len(yaws), h, 6).max(1)
+    goal_ext = np.asarray(axis_extents(params, config, goal, goal_radius, place.extent_steps)).max(0)
+    c_goal = np.asarray(goal.c).mean(0)
+    goal_ext[5] = c_goal[2] - support_height  # the goal stands on the support: its bottom is known
+    goal_box = _placement(c_goal, goal_ext)
+
+    k, centroids, ext = sample_candidates(relation, held_ext, goal_box, support_height, forward, place, rng)
+    holds = np.array([relation_holds(relation, _placement(c, e), goal_box, forward) for c, e in zip(centroids, ext)])
+    if not holds.any():
+        raise NoPlacementError(f"no sampled pose satisfies {relation!r} on the estimated extents")
+
+    keep = np.flatnonzero(holds)
+    motions = np.tile(np.eye(4), (len(keep), 1, 1))
+    motions[:, :3, :3] = rotations[k[keep]]
+    motions[:, :3, 3] = centroids[keep] - np.einsum("nij,j->ni", rotations[k[keep]], c_held)
+    motion = jnp.asarray(motions, jnp.float32)
+    moved = jax.vmap(lambda m: held.transform(m[:3, :3], m[:3, 3]))(motion)
+    worst = np.asarray(_placement_logits(params, config, moved, held_radius, obstacles))
+    free = worst <= place.collision_threshold
+    if not free.any():
+        raise NoPlacementError(f"all {len(keep)} placements satisfying {relation!r} collide")
+    order = np.flatnonzero(free)[np.argsort(worst[free])]
+    if relation == "inside":  # lowest release first among the free ones, then the safest
+        order = order[np.lexsort((worst[order], centroids[keep][order, 2]))]
+    return [PlacementCandidate(motion=motions[i], margin=float(-worst[i])) for i in order]
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _placement_logits(params, config: OricornConfig, moved: ObjectState, radius, obstacles: Obstacles) -> jax.Array:
+    """Largest collision logit (n,) of moved states (n, H) against the obstacles of every hypothesis."""
+    n, h = moved.c.shape[:2]
+    flat = jax.tree.map(lambda x: x.reshape((n * h,) + x.shape[2:]), moved)
+    budget = int(np.ceil(0.5 * n * h * obstacles.object_mask.size))
+    col, pln = pair_logits(params, config, obstacles, flat, *sphere_bounds(flat, radius), budget)
+    return jnp.max(worst_logit(col, pln).reshape(n, h), axis=-1)

@@ -1,0 +1,49 @@
+"""``defcorn/Grasp-v0``: grasp the target among 5 tabletop objects and lift it 50 cm (the paper's protocol).
+
+The pick-and-place env with a fixed setting: table scenes of 5 objects (novel shapes), a fetch
+command naming the target, and success = the target held by both fingers with its bottom 50 cm
+above where it started. As in the paper, the observation also gives the target's position (its
+true centroid at the start), by which the planner picks its estimated state (the nearest c), and
+like the motion task the static boxes of the furniture (the table: known, not estimated).
+Actions are the pick-and-place ones: a joint path and a gripper command (e.g. reach + close, lift).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from gymnasium import spaces
+
+from defcorn_env.tasks.motion import MAX_BOXES, OBS_BOXES, box_array
+from defcorn_env.tasks.pick_place import PickPlaceConfig, PickPlaceEnv, object_placements
+
+OBS_TARGET_POSITION = "target_position"
+
+
+def default_config() -> PickPlaceConfig:
+    return PickPlaceConfig(scene_kind="table", num_objects=5, split="test", template="fetch", lift_height=0.5,
+                           max_actions=3)
+
+
+class GraspEnv(PickPlaceEnv):
+    """Tabletop grasping: lift the named target 50 cm and hold it."""
+
+    def __init__(self, config: PickPlaceConfig | None = None, render_mode: str | None = None, **overrides):
+        super().__init__(replace(config or default_config(), **overrides), render_mode=render_mode)
+        self.observation_space = spaces.Dict({
+            **self.observation_space.spaces,
+            OBS_TARGET_POSITION: spaces.Box(-np.inf, np.inf, (3,), np.float32),
+            OBS_BOXES: spaces.Box(-np.inf, np.inf, (MAX_BOXES, 6), np.float32),
+        })
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = super().reset(seed=seed, options=options)
+        self._target_start = object_placements(self._built, self.data)[self.command.target_index].centroid
+        return self._with_target(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return self._with_target(obs), reward, terminated, truncated, info
+
+    def _with_target(self, obs: dict) -> dict:
+        return {**obs, OBS_TARGET_POSITION: self._target_start.astype(np.float32), OBS_BOXES: box_array(self.scene)}

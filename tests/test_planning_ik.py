@@ -1,0 +1,57 @@
+"""mink IK of the Panda: reachable poses are reached within the limits, unreachable ones are reported."""
+import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
+
+import numpy as np
+import pytest
+
+from defcorn_agent.planning.errors import IKError, PlanningInputError
+from defcorn_agent.planning.ik import PandaIK, grasp_configurations, place_configurations, pose
+from defcorn_env import robot
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # gripper z pointing down
+
+
+@pytest.fixture(scope="module")
+def ik():
+    return PandaIK((0.0, 0.0, 0.4))
+
+
+def _assert_at(ik, q, target):
+    lo, hi = robot.arm_joint_ranges().T
+    assert np.all(q >= lo) and np.all(q <= hi)
+    reached = ik.fk(q)
+    assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) <= ik.config.position_tolerance + 1e-9
+    cos = (np.trace(reached[:3, :3].T @ target[:3, :3]) - 1) / 2
+    assert np.arccos(np.clip(cos, -1, 1)) <= ik.config.orientation_tolerance + 1e-9
+
+
+def test_reaches_poses_of_random_configurations(ik):
+    lo, hi = robot.arm_joint_ranges().T
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        target = ik.fk(rng.uniform(lo, hi))
+        _assert_at(ik, ik.solve(target, robot.HOME_QPOS), target)
+
+
+def test_unreachable_targets_raise(ik):
+    far = pose(DOWN, [1.6, 0.0, 0.5])
+    with pytest.raises(IKError, match="unreachable"):
+        ik.solve(far, robot.HOME_QPOS, stage="far")
+    with pytest.raises(PlanningInputError):
+        ik.solve(np.full((4, 4), np.nan), robot.HOME_QPOS)
+    with pytest.raises(PlanningInputError):
+        ik.fk(np.zeros(6))
+
+
+def test_pick_and_place_stages(ik):
+    grasp = pose(DOWN, [0.5, 0.1, 0.65])
+    qs = grasp_configurations(ik, grasp, robot.HOME_QPOS, approach=0.1, lift=0.15)
+    assert list(qs) == ["pregrasp", "grasp", "lift"]
+    _assert_at(ik, qs["grasp"], grasp)
+    np.testing.assert_allclose(ik.fk(qs["pregrasp"])[:3, 3], [0.5, 0.1, 0.75], atol=3e-3)  # backed off along -z_gripper
+    np.testing.assert_allclose(ik.fk(qs["lift"])[:3, 3], [0.5, 0.1, 0.80], atol=3e-3)
+    placed = place_configurations(ik, pose(DOWN, [0.45, -0.2, 0.6]), qs["lift"])
+    assert list(placed) == ["preplace", "place", "retreat"]
+    np.testing.assert_allclose(ik.fk(placed["preplace"])[:3, 3], [0.45, -0.2, 0.7], atol=3e-3)
+    with pytest.raises(IKError, match="grasp"):
+        grasp_configurations(ik, pose(DOWN, [0.3, 0.0, -0.5]), robot.HOME_QPOS)

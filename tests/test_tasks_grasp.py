@@ -1,0 +1,50 @@
+"""defcorn/Grasp-v0: five tabletop objects, the target's position, success = lifted 50 cm and held."""
+import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
+
+import gymnasium as gym
+import numpy as np
+
+from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
+from defcorn_env.tasks.reach import Reacher
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def make(**overrides):
+    return gym.make("defcorn/Grasp-v0", num_views=2, height=48, width=48, **overrides).unwrapped
+
+
+def test_observation_names_and_locates_the_target():
+    env = make()
+    obs, info = env.reset(seed=2)
+    assert env.observation_space.contains(obs)
+    assert env.scene.kind == "table" and len(info["categories"]) == 5 and info["command"]["template"] == "fetch"
+    k = env.command.target_index
+    np.testing.assert_allclose(obs[OBS_TARGET_POSITION], env._built.world_centroids(env.data)[k], atol=1e-5)
+    assert env.config.lift_height == 0.5 and env.config.split == "test"
+    assert np.count_nonzero(np.any(obs["boxes"][:, 3:] > 0, axis=1)) == len(env.scene.boxes) == 5
+    env.close()
+
+
+def _scripted_grasp(env, lift):
+    """Top-down grasp of the target with the true geometry, then a straight lift of ``lift`` metres."""
+    k = env.command.target_index
+    pos = env._built.object_poses(env.data)[0][k]
+    top = env._built.assets[k].mesh.vertices[:, 2].max()
+    grasp = pos + [0.0, 0.0, max(0.55 * top, 0.05)]
+    reacher = Reacher(env.scene.robot_base)
+    q = env._qpos()[:7].astype(float)
+    q_pre = reacher.solve(DOWN, grasp + [0, 0, 0.15], q)
+    q_grasp = reacher.solve(DOWN, grasp, q_pre)
+    env.step({"path": np.stack([q_pre, q_grasp]), "gripper": 1})
+    q_lift = reacher.solve(DOWN, grasp + [0, 0, lift], q_grasp)
+    return env.step({"path": q_lift[None], "gripper": 1})
+
+
+def test_lifting_50_cm_succeeds_and_20_cm_does_not():
+    env = make(num_objects=1)
+    for lift, expect in ((0.55, 1.0), (0.2, 0.0)):
+        env.reset(seed=3)
+        _, reward, _, _, info = _scripted_grasp(env, lift)
+        assert info["held"] and reward == expect
+    env.close()
