@@ -8,6 +8,7 @@
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
     defcorn-eval  estimation --weights runs/def/weights --data data/scenes_test [--samples 32]
     defcorn-eval  grounding [--clip assets/clip] [--weights assets/oricorn] [--scenes 20]
+    defcorn-eval  motion | grasp [--scenes 200] [--estimator runs/def/weights]
 """
 from __future__ import annotations
 
@@ -176,6 +177,20 @@ def _eval_grounding(args) -> dict:
     return run(args)
 
 
+def _planning_eval_parser(task: str):
+    def add_parser(sub) -> None:
+        from defcorn_agent.planning.evaluate import add_arguments
+
+        add_arguments(sub.add_parser(task, help=f"{task} planning benchmark (oracle or estimated states)"), task)
+    return add_parser
+
+
+def _eval_planning(args) -> dict:
+    from defcorn_agent.planning.evaluate import run
+
+    return run(args)
+
+
 def _run(prog: str, commands: dict, argv: list[str] | None) -> int:
     """Parse ``argv`` for ``commands`` {name: (add_parser(sub), handler(args) -> dict)}; print the handler's
     result as JSON (and write it to ``--out`` where the command has one)."""
@@ -201,7 +216,9 @@ def train_main(argv: list[str] | None = None) -> int:
 def eval_main(argv: list[str] | None = None) -> int:
     return _run("defcorn-eval", {"oricorn": (_eval_parser, _eval_oricorn),
                                  "estimation": (_estimation_eval_parser, _eval_estimation),
-                                 "grounding": (_grounding_eval_parser, _eval_grounding)}, argv)
+                                 "grounding": (_grounding_eval_parser, _eval_grounding),
+                                 "motion": (_planning_eval_parser("motion"), _eval_planning),
+                                 "grasp": (_planning_eval_parser("grasp"), _eval_planning)}, argv)
 
 
 if __name__ == "__main__":
