@@ -23,6 +23,7 @@ from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.reach import Reacher, forward_rotation, robot_contacts
+from defcorn_env.tasks.viewer import SceneViewerMixin
 
 OBS_GOAL_QPOS = "goal_qpos"
 OBS_BOXES = "boxes"
@@ -98,9 +99,10 @@ def compartments(scene: SceneSpec) -> list[tuple[float, float]]:
     return [(lo.top, hi.pos[2] - hi.half[2]) for lo, hi in zip(boards[:-1], boards[1:])]
 
 
-class MotionPlanEnv(gym.Env):
+class MotionPlanEnv(SceneViewerMixin, gym.Env):
     """Collision-free motion planning for a Franka Panda between shelf compartments."""
 
+    viewer_elevation = -20.0
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, config: MotionPlanConfig | None = None, render_mode: str | None = None, **overrides):
@@ -250,22 +252,3 @@ class MotionPlanEnv(gym.Env):
             "object_poses": np.concatenate([positions, quats], axis=1).astype(np.float32),  # (K, 7)
             "scene": self.scene.to_dict(),
         }
-
-    def render(self):
-        if self.render_mode != "rgb_array" or self._built is None:
-            return None
-        if self._viewer_renderer is None:
-            self._viewer_renderer = mujoco.Renderer(self._built.model, 240, 320)
-        cam = mujoco.MjvCamera()
-        cam.lookat[:] = self.scene.workspace_center
-        cam.distance, cam.azimuth, cam.elevation = 1.9, 200.0, -20.0
-        self._viewer_renderer.update_scene(self.data, camera=cam)
-        return self._viewer_renderer.render().copy()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._viewer_renderer is not None:
-            self._viewer_renderer.close()
-            self._viewer_renderer = None

@@ -22,6 +22,7 @@ from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, RenderedViews, SceneRendere
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.commands import Command, sample_command
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
+from defcorn_env.tasks.viewer import SceneViewerMixin
 
 FORWARD = np.array([1.0, 0.0])  # the robot base faces world +x
 COMMAND_CHARSET = string.ascii_letters + string.digits + " .,'-!?"
@@ -68,7 +69,7 @@ def object_placements(built: SceneModel, data: mujoco.MjData) -> list[Placement]
     ]
 
 
-class PickPlaceEnv(gym.Env):
+class PickPlaceEnv(SceneViewerMixin, gym.Env):
     """Language-directed pick-and-place with a Franka Panda on a table or shelf."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -263,23 +264,4 @@ class PickPlaceEnv(gym.Env):
             "held": self.is_held(self.command.target_index),
             "actions_taken": self._actions_taken,
         }
-
-    def render(self):
-        if self.render_mode != "rgb_array" or self._built is None:
-            return None
-        if self._viewer_renderer is None:
-            self._viewer_renderer = mujoco.Renderer(self._built.model, 240, 320)
-        cam = mujoco.MjvCamera()
-        cam.lookat[:] = self.scene.workspace_center
-        cam.distance, cam.azimuth, cam.elevation = 1.9, 200.0, -30.0
-        self._viewer_renderer.update_scene(self.data, camera=cam)
-        return self._viewer_renderer.render().copy()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._viewer_renderer is not None:
-            self._viewer_renderer.close()
-            self._viewer_renderer = None
 
