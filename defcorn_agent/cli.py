@@ -49,6 +49,9 @@ def _estimator_train_parser(sub) -> None:
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
     p.add_argument("--variant", choices=("def", "detr3d", "nondm"), default="def")
+    p.add_argument("--confidence-target", choices=("quality", "matched"), default="quality",
+                   help="confidence head target: distance to the nearest object, or the paper's Hungarian match")
+    p.add_argument("--learning-rate", type=float, default=4e-4)
 
 
 def _train_estimator(args) -> dict:
@@ -60,8 +63,10 @@ def _train_estimator(args) -> dict:
         return {"exported": str(export_estimator(args.workdir / "checkpoint", args.export))}
     oricorn_config = load_weights(args.oricorn_weights)[1]
     make = estimator_configs.small_config if args.model == "small" else estimator_configs.default_config
-    config = make(oricorn_config, variant=args.variant)
-    train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every)
+    nms = {"nms_radius": 0.0} if args.confidence_target == "matched" else {}
+    config = make(oricorn_config, variant=args.variant, confidence_target=args.confidence_target, **nms)
+    train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
+                                 learning_rate=args.learning_rate)
     return train_estimator(args.workdir, args.data, args.minutes, args.steps, config, train, args.oricorn_weights,
                            progress=not args.no_progress)
 
@@ -133,6 +138,8 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
+    p.add_argument("--refine-stride", type=int, default=2, help="render masks on every stride-th pixel")
+    p.add_argument("--refine-sets", type=int, default=None, help="refine only the most confident sets (default: all)")
     p.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this budget runs out")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
@@ -144,7 +151,8 @@ def _eval_estimation(args) -> dict:
 
     params, config, _ = load_estimator(args.weights)
     oricorn_params, oricorn_config, _ = load_weights(args.oricorn_weights)
-    refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps)
+    refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
+                              args.refine_stride, args.refine_sets)
                  if args.refine_steps else None)
     return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes,
                               refine_fn, minutes=args.minutes)

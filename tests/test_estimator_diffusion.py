@@ -1,6 +1,7 @@
 """DEF diffusion: schedule, forward noising vs DDIM, slot renewal, the batched sampler, NonDM, ``estimate`` errors."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -14,6 +15,7 @@ from defcorn_agent.estimator.config import EstimatorInputError, default_config, 
 
 CFG = CONFIGS["def"]
 B = 3
+NO_NMS = {v: dataclasses.replace(c, nms_radius=0.0) for v, c in CONFIGS.items()}  # keep == confidence > threshold
 
 
 @functools.lru_cache(maxsize=None)
@@ -22,9 +24,9 @@ def scene():
     return rgb, intrinsics, extrinsics, np.array([True, True, False])
 
 
-def run(key, threshold=0.5, variant="def"):
+def run(key, threshold=0.5, variant="def", configs=NO_NMS):
     rgb, intrinsics, extrinsics, mask = scene()
-    return diffusion.sample(params_for(variant), key, rgb, intrinsics, extrinsics, mask, CONFIGS[variant],
+    return diffusion.sample(params_for(variant), key, rgb, intrinsics, extrinsics, mask, configs[variant],
                             num_samples=B, scene_center=CENTRE, threshold=threshold)
 
 
@@ -70,6 +72,23 @@ def test_renew_slots_replaces_only_low_confidence():
     noise = np.asarray(jax.random.normal(key, x.shape))
     np.testing.assert_array_equal(out[[0, 3]], 3.0)
     np.testing.assert_array_equal(out[[1, 2]], noise[[1, 2]])
+
+
+def test_suppress_duplicates_keeps_the_most_confident_of_close_slots():
+    centres = jnp.array([[0.0, 0, 0], [0.01, 0, 0], [0.1, 0, 0], [0.105, 0, 0], [0.3, 0, 0]])
+    confidence = jnp.array([0.6, 0.9, 0.7, 0.8, 0.2])
+    keep = jnp.array([True, True, True, True, False])
+    out = np.asarray(jax.jit(diffusion.suppress_duplicates)(centres, confidence, keep, 0.02))
+    np.testing.assert_array_equal(out, [False, True, False, True, False])   # slot 4 was not kept to begin with
+    np.testing.assert_array_equal(diffusion.suppress_duplicates(centres, confidence, keep, 0.0), keep)
+
+
+def test_sampler_keeps_no_two_slots_within_the_nms_radius():
+    est = run(jax.random.PRNGKey(0), threshold=-1.0, configs=CONFIGS)      # every slot is above the threshold
+    for c, keep in zip(np.asarray(est.states.c), np.asarray(est.keep)):
+        kept = c[keep]
+        gaps = np.linalg.norm(kept[:, None] - kept[None], axis=-1)[np.triu_indices(len(kept), 1)]
+        assert keep.any() and np.all(gaps >= CFG.nms_radius)
 
 
 def test_sampler_shapes_keep_and_determinism():

@@ -17,7 +17,8 @@ import pytest
 
 from defcorn_agent.estimator.data import training_batch
 from defcorn_agent.estimator.losses import (
-    augment_views, create_train_state, hungarian, make_estimator_loss, make_train_step, matching_cost, set_loss,
+    augment_views, confidence_targets, create_train_state, hungarian, make_estimator_loss, make_train_step,
+    matching_cost, set_loss,
 )
 from defcorn_agent.oricorn import ObjectState, small_config
 from defcorn_agent.oricorn.model import Oricorn
@@ -127,6 +128,18 @@ def test_set_loss_matches_valid_targets_only():
     assert float(metrics["dist_loss"]) == pytest.approx(0.0, abs=1e-6)
     assert float(metrics["chamfer"]) == pytest.approx(0.0, abs=1e-6) and float(metrics["centre_error"]) < 1e-6
     assert 0 < float(loss) < 1e-3  # only the (small) BCE of confident, correct logits remains
+
+
+def test_quality_confidence_targets_follow_the_nearest_object():
+    cost = jnp.array([[0.0, 5.0, 0.1], [2.0, 9.0, 1.0], [0.5, 0.2, 3.0]])
+    mask = jnp.array([True, False, True])              # column 1 is padding: never the nearest
+    matched = jnp.array([True, False, True])
+    q = np.asarray(confidence_targets(cost, mask, matched, "quality", quality_tau=0.5))
+    np.testing.assert_allclose(q, np.exp(-np.array([0.0, 1.0, 0.5]) / 0.5), rtol=1e-6)
+    np.testing.assert_array_equal(confidence_targets(cost, mask, matched, "matched"), [1.0, 0.0, 1.0])
+    assert np.all(np.asarray(confidence_targets(cost, jnp.zeros(3, bool), matched, "quality")) == 0.0)
+    with pytest.raises(ValueError, match="confidence target"):
+        confidence_targets(cost, mask, matched, "iou")
 
 
 def test_set_loss_falls_when_optimising_slots():

@@ -39,6 +39,9 @@ class EstimatorConfig:
 
     ``z_channels`` and ``num_rep_points`` must match the oriCORN config that made the target states.
     ``conf_threshold`` (epsilon) is a probability: a slot is kept / not renewed iff sigmoid(logit) > it.
+    The paper trains the confidence on Hungarian matches (``confidence_target="matched"``,
+    ``nms_radius=0``); the default here trains it on the slot's distance to the nearest object, which
+    a short training run learns far sooner, and removes the duplicates that allows at the end.
     """
 
     variant: str = "def"
@@ -59,6 +62,10 @@ class EstimatorConfig:
     cosine_offset: float = 0.008              # s of the cosine schedule (Nichol & Dhariwal)
     diffusion_steps: int = 5                  # T: DDIM steps at inference
     conf_threshold: float = 0.5               # epsilon
+    confidence_target: str = "quality"        # the confidence head's training target (losses.CONFIDENCE_TARGETS):
+    quality_tau: float = 1.0                  #   "quality" exp(-dist / tau) to the nearest object, or the paper's
+    nms_radius: float = 0.03                  #   "matched"; kept slots whose c lies within nms_radius (m) of a more
+                                              #   confident kept slot are dropped (0: off, the paper's behaviour)
     scene_scale: float = 0.3                  # metres
     z_scale: float = 1.0
     near: float = 1e-2                        # metres: points nearer to a camera plane are not seen
@@ -73,6 +80,8 @@ class EstimatorConfig:
             raise ValueError(f"unet_widths {self.unet_widths} must be multiples of {FEATURE_GROUPS}")
         if self.qkv_size % self.num_heads:
             raise ValueError(f"qkv_size {self.qkv_size} must be a multiple of num_heads {self.num_heads}")
+        if self.confidence_target not in ("matched", "quality"):
+            raise ValueError(f"confidence_target must be 'matched' or 'quality', got {self.confidence_target!r}")
         if not 1 <= self.diffusion_steps <= self.train_timesteps:
             raise ValueError("need 1 <= diffusion_steps <= train_timesteps")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))

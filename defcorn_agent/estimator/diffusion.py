@@ -67,6 +67,22 @@ def renew_slots(key: jax.Array, x: jax.Array, confidence: jax.Array, threshold) 
     return jnp.where((confidence > threshold)[:, None], x, jax.random.normal(key, x.shape, x.dtype))
 
 
+def suppress_duplicates(centres: jax.Array, confidence: jax.Array, keep: jax.Array, radius) -> jax.Array:
+    """Greedy non-maximum suppression of one set: centres (N, 3), confidence (N,), keep (N,) bool -> keep (N,).
+
+    In order of confidence, a kept slot is dropped when its centre lies within ``radius`` (m) of an
+    already accepted slot; radius 0 keeps ``keep`` as it is.
+    """
+    close = jnp.sum(jnp.square(centres[:, None] - centres[None]), axis=-1) < jnp.square(radius)
+
+    def accept(k, accepted):
+        i = order[k]
+        return accepted.at[i].set(keep[i] & ~jnp.any(accepted & close[i]))
+
+    order = jnp.argsort(-confidence)
+    return jax.lax.fori_loop(0, confidence.shape[0], accept, jnp.zeros_like(keep))
+
+
 def inference_times(config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
     """(times, next_times) of the sampler, each (T,) int32: evenly spaced, descending, ending at -1.
 
@@ -111,6 +127,7 @@ def sample_from_features(params, key, features, cameras: Cameras, config: Estima
     """B = ``num_samples`` sample sets in parallel from precomputed ``image_features`` and ``cameras``.
 
     ``threshold`` (default ``config.conf_threshold``) is traced: changing it does not recompile.
+    ``keep``: above the threshold and not a duplicate (``suppress_duplicates`` at ``config.nms_radius``).
     NonDM's sets are all the same single pass.
     """
     threshold = config.conf_threshold if threshold is None else threshold
@@ -120,7 +137,10 @@ def sample_from_features(params, key, features, cameras: Cameras, config: Estima
                                                 chain(params, key))
     else:
         x0, confidence = jax.vmap(lambda k: chain(params, k))(jax.random.split(key, num_samples))
-    return Estimate(unflatten_state(x0, cameras.center, config), confidence, confidence > threshold)
+    states = unflatten_state(x0, cameras.center, config)
+    keep = jax.vmap(suppress_duplicates, in_axes=(0, 0, 0, None))(states.c, confidence, confidence > threshold,
+                                                                  config.nms_radius)
+    return Estimate(states, confidence, keep)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "num_samples"))

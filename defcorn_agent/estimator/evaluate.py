@@ -27,9 +27,13 @@ TARGETS = {"AP25": 0.70, "AP50": 0.30, "total_s": 0.10}    # this project's, on 
 
 
 def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig, steps: int = 100,
-                 stride: int = 2) -> Callable[[dict, Estimate], tuple[Estimate, np.ndarray]]:
+                 stride: int = 2, sets: int | None = None) -> Callable[[dict, Estimate], tuple[Estimate, np.ndarray]]:
     """refine_fn for ``evaluate_estimator``: f_seg's foreground masks as targets, f_ray-rendered masks fitted
-    by ``refine.refine``; returns the refined estimate and each set's final soft IoU."""
+    by ``refine.refine`` on a grid of ``stride``; returns the refined estimate and each set's final soft IoU.
+
+    ``sets``: refine only that many of the B sets, those of highest mean kept confidence (None: all);
+    the estimate returned then holds just those sets. Cost is linear in sets x steps / stride².
+    """
     import functools
 
     from defcorn_agent.estimator import model
@@ -46,6 +50,9 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
     def refine_fn(record: dict, result: Estimate) -> tuple[Estimate, np.ndarray]:
         cams = (record["intrinsics"], record["extrinsics"], record["view_mask"])
         target = foreground(record["rgb"], *cams)
+        if sets is not None and sets < result.keep.shape[0]:
+            chosen = np.argsort(-_set_scores(result), kind="stable")[:sets]
+            result = jax.tree.map(lambda x: x[chosen], result)
         out = refine(ray_fn, result.states, result.keep, target, *cams, steps=steps, stride=stride,
                      top_h=min(2, result.keep.shape[0]))
         return result._replace(states=jax.block_until_ready(out.states)), np.asarray(out.iou)
@@ -53,9 +60,14 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
     return refine_fn
 
 
-def _best_set(result: Estimate) -> int:
+def _set_scores(result: Estimate) -> np.ndarray:
+    """(B,) mean confidence of each set's kept slots."""
     confidence = np.asarray(result.confidence) * np.asarray(result.keep)
-    return int(np.argmax(confidence.sum(1) / np.maximum(np.asarray(result.keep).sum(1), 1)))
+    return confidence.sum(1) / np.maximum(np.asarray(result.keep).sum(1), 1)
+
+
+def _best_set(result: Estimate) -> int:
+    return int(np.argmax(_set_scores(result)))
 
 
 def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,

@@ -100,29 +100,49 @@ def hungarian(cost: jax.Array, target_mask: jax.Array) -> Assignment:
     return Assignment(*jax.pure_callback(_assign_host, out, cost, target_mask, vmap_method="broadcast_all"))
 
 
+CONFIDENCE_TARGETS = ("matched", "quality")
+"""matched: the paper's BCE target, 1 for Hungarian-matched slots, 0 otherwise. quality: the soft
+target exp(−dist(slot, its nearest true object) / τ), matched or not (a duplicate of an object is
+confident too, so inference removes duplicates by ``diffusion.suppress_duplicates``)."""
+
+
+def confidence_targets(cost: jax.Array, target_mask: jax.Array, matched: jax.Array, kind: str = "matched",
+                       quality_tau: float = 1.0) -> jax.Array:
+    """BCE targets (N,) of the confidence head from the slot-target costs (N, G), mask (G,), matched (N,)."""
+    if kind == "matched":
+        return matched.astype(jnp.float32)
+    if kind == "quality":
+        nearest = jnp.min(jnp.where(target_mask[None, :], cost, jnp.inf), axis=1)
+        return jnp.where(jnp.isfinite(nearest), jnp.exp(-nearest / quality_tau), 0.0)
+    raise ValueError(f"confidence target must be one of {CONFIDENCE_TARGETS}, got {kind!r}")
+
+
 def set_loss(pred: ObjectState, conf_logits: jax.Array, target: ObjectState, target_mask: jax.Array,
-             weights=DIST_WEIGHTS) -> tuple[jax.Array, dict]:
+             weights=DIST_WEIGHTS, confidence_target: str = "matched", quality_tau: float = 1.0
+             ) -> tuple[jax.Array, dict]:
     """The paper's matched set loss for one scene, divided by the number of true objects K.
 
     pred (N, ...) and conf_logits (N,); target (G, ...) with target_mask (G,). Loss =
-    (Σ_matched dist + Σ_slots BCE(conf, matched)) / max(K, 1). Metrics over matched slots:
-    ``chamfer`` (CD, m²), ``centre_error`` (|c − c'|, m); ``conf_accuracy`` over all slots
-    (logit > 0 predicts matched), ``num_matched``, and the two loss parts.
+    (Σ_matched dist + Σ_slots BCE(conf, q)) / max(K, 1), q from ``confidence_targets``. Metrics
+    over matched slots: ``chamfer`` (CD, m²), ``centre_error`` (|c − c'|, m); ``conf_accuracy``
+    over all slots ((logit > 0) == (q > 0.5)), ``num_matched``, and the two loss parts.
     """
-    match = hungarian(matching_cost(jax.lax.stop_gradient(pred), target, weights), target_mask)
+    cost = matching_cost(jax.lax.stop_gradient(pred), target, weights)
+    match = hungarian(cost, target_mask)
     paired = jax.tree_util.tree_map(lambda x: x[match.target], target)
     terms = jax.vmap(distance_terms)(pred, paired)
     matched = match.matched.astype(jnp.float32)
+    conf_target = confidence_targets(cost, target_mask, match.matched, confidence_target, quality_tau)
     num_objects = jnp.maximum(jnp.sum(target_mask.astype(jnp.float32)), 1.0)
     dist_loss = jnp.sum(weighted_distance(terms, weights) * matched) / num_objects
-    conf_loss = jnp.sum(optax.sigmoid_binary_cross_entropy(conf_logits, matched)) / num_objects
+    conf_loss = jnp.sum(optax.sigmoid_binary_cross_entropy(conf_logits, conf_target)) / num_objects
     num_matched = jnp.sum(matched)
     over_matched = lambda v: jnp.sum(jax.lax.stop_gradient(v) * matched) / jnp.maximum(num_matched, 1.0)  # noqa: E731
     metrics = dict(
         dist_loss=dist_loss, conf_loss=conf_loss, num_matched=num_matched,
         chamfer=over_matched(terms.chamfer),
         centre_error=over_matched(jnp.linalg.norm(pred.c - paired.c, axis=-1)),
-        conf_accuracy=jnp.mean(((conf_logits > 0) == match.matched).astype(jnp.float32)),
+        conf_accuracy=jnp.mean(((conf_logits > 0) == (conf_target > 0.5)).astype(jnp.float32)),
     )
     return dist_loss + conf_loss, metrics
 
@@ -184,7 +204,8 @@ def _camera_tuple(intrinsics, extrinsics, view_mask):
 def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn: Callable, q_sample_fn: Callable,
                         num_timesteps: int, recurrent_h: int = 4, num_slots: int = 16, min_views: int = 2,
                         max_shift: int = 2, seg_weight: float = 1.0, weights=DIST_WEIGHTS,
-                        cameras_fn: Callable = _camera_tuple) -> Callable:
+                        cameras_fn: Callable = _camera_tuple, confidence_target: str = "matched",
+                        quality_tau: float = 1.0) -> Callable:
     """The DEF training loss ``loss(params, batch, key) -> (loss, metrics)`` (pure; jit it).
 
     Model functions (one scene, configs bound; the loss vmaps them over the batch):
@@ -200,12 +221,14 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
     random slots, the other slots holding q_sample(0, T − 1) (terminal noise); pick
     ``recurrent_h`` distinct timesteps, descending; round 1 denoises q_sample(x⁰, t₁), round k > 1
     denoises q_sample(x̂⁰ of round k − 1, t_k) with a stop_gradient between rounds; each round's
-    x̂⁰ gets ``set_loss``, summed over rounds. Plus ``seg_weight`` × the pixel BCE of segment_fn
+    x̂⁰ gets ``set_loss`` (with ``confidence_target`` and ``quality_tau``), summed over rounds. Plus ``seg_weight`` × the pixel BCE of segment_fn
     against masks > 0 on kept views and pixels. Metrics (batch means): ``loss``, ``set_loss``
     (summed over rounds), ``seg_loss``, and the ``set_loss`` metrics as (h,) arrays, one per round.
     """
     if not 1 <= recurrent_h <= num_timesteps:
         raise ValueError(f"need 1 <= recurrent_h <= num_timesteps, got {recurrent_h}, {num_timesteps}")
+    if confidence_target not in CONFIDENCE_TARGETS:
+        raise ValueError(f"confidence target must be one of {CONFIDENCE_TARGETS}, got {confidence_target!r}")
 
     def scene_loss(params, scene: dict, key: jax.Array):
         k_aug, k_slots, k_pad, k_t, k_rounds = jax.random.split(key, 5)
@@ -223,7 +246,8 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
         def one_round(x0_in, inputs):
             t, k = inputs
             x0_hat, conf = denoise_fn(params, features, cameras, q_sample_fn(k, x0_in, t, cameras), t)
-            return jax.lax.stop_gradient(x0_hat), set_loss(x0_hat, conf, target, scene["target_mask"], weights)
+            return jax.lax.stop_gradient(x0_hat), set_loss(x0_hat, conf, target, scene["target_mask"], weights,
+                                                             confidence_target, quality_tau)
 
         round_keys = jax.random.split(k_rounds, recurrent_h)
         _, (round_losses, round_metrics) = jax.lax.scan(one_round, x0, (timesteps, round_keys))

@@ -52,7 +52,8 @@ def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
         lambda p, rgb, c: model.image_features(p, rgb, c, config),
         lambda p, f: model.segment(p, f, config),
         lambda k, s, t, c: diffusion.q_sample_state(k, s, t, c, config),
-        config.train_timesteps, rounds, num_slots=config.num_slots, cameras_fn=model.make_cameras)
+        config.train_timesteps, rounds, num_slots=config.num_slots, cameras_fn=model.make_cameras,
+        confidence_target=config.confidence_target, quality_tau=config.quality_tau)
     return jax.jit(step)
 
 
