@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
-# The whole GPU training pipeline, run as a detached job that outlives one device call (see README "GPU").
-#   source .gl/activate.sh; bash examples/gpu_train.sh "$OUT" 560   # starts it (or finds it running), waits
-#                                                                    # up to 560 s, returns what is finished
-# Call again (within the machine's warm window) to wait for the rest. Stages, in order:
+# The whole GPU training pipeline from scratch; run it through examples/gpu_job.sh (see README "GPU"):
+#   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_train.sh "$OUT" 560
+# Stages, in order:
 #   1. datagen figures (benchmarks/datagen.py)             -> datagen.json
 #   2. oriCORN pre-training, beside it the estimator's scenes and the grounding CLIP -> oricorn.tgz, clip.tgz
 #   3. collision benchmark alone on the GPU                 -> collision.json
@@ -10,9 +9,7 @@
 #   5. estimation benchmark (DEF alone, timed; baselines side by side), grounding benchmark -> results.tgz
 # Minutes per stage: ORICORN_MINUTES, CLIP_MINUTES, ESTIMATOR_MINUTES; MODEL=small runs it on a CPU.
 set -u
-out=${1:?usage: gpu_train.sh OUT_DIR [WAIT_SECONDS]}
-wait_s=${2:-560}
-res=runs/results
+res=${res:-runs/results}
 mkdir -p "$res/logs"
 
 pipeline() {
@@ -77,15 +74,4 @@ pipeline() {
   touch "$res/done"
 }
 
-if [ ! -f "$res/pid" ] || ! kill -0 "$(cat "$res/pid")" 2>/dev/null; then
-  [ -f "$res/done" ] || { export -f pipeline; export res; setsid bash -c pipeline > "$res/logs/pipeline.log" 2>&1 &
-                          echo $! > "$res/pid"; }
-fi
-for _ in $(seq "$wait_s"); do  # until done, or the pipeline died
-  [ -f "$res/done" ] || ! kill -0 "$(cat "$res/pid")" 2>/dev/null && break; sleep 1
-done
-tail -n 20 "$res/logs/stages.txt"
-for f in datagen.json collision.json oricorn_eval.json oricorn.tgz clip.tgz estimator.tgz; do
-  [ -f "$res/$f" ] && cp "$res/$f" "$out/"
-done
-tar czf "$out/logs.tgz" -C "$res" logs
+pipeline

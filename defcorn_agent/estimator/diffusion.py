@@ -30,6 +30,16 @@ class Estimate(NamedTuple):
     confidence: jax.Array
     keep: jax.Array
 
+    def set_scores(self) -> np.ndarray:
+        """(B,) mean confidence of each set's kept slots (0 for a set that keeps none): how sets are ranked."""
+        keep = np.asarray(self.keep)
+        return (np.asarray(self.confidence) * keep).sum(1) / np.maximum(keep.sum(1), 1)
+
+    def ranked(self, count: int | None = None) -> "Estimate":
+        """The ``count`` (default all) sets of highest ``set_scores``, best first."""
+        order = np.argsort(-self.set_scores(), kind="stable")[:count]
+        return jax.tree.map(lambda x: x[order], self)
+
 
 def alphas_cumprod(config: EstimatorConfig) -> np.ndarray:
     """Cosine schedule (Nichol & Dhariwal): alpha_bar[t], t = 0 .. train_timesteps - 1, from ~1 down to 0."""

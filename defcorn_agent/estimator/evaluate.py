@@ -50,9 +50,8 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
     def refine_fn(record: dict, result: Estimate) -> tuple[Estimate, np.ndarray]:
         cams = (record["intrinsics"], record["extrinsics"], record["view_mask"])
         target = foreground(record["rgb"], *cams)
-        if sets is not None and sets < result.keep.shape[0]:
-            chosen = np.argsort(-_set_scores(result), kind="stable")[:sets]
-            result = jax.tree.map(lambda x: x[chosen], result)
+        if sets is not None:
+            result = result.ranked(sets)
         out = refine(ray_fn, result.states, result.keep, target, *cams, steps=steps, stride=stride,
                      top_h=min(2, result.keep.shape[0]))
         return result._replace(states=jax.block_until_ready(out.states)), np.asarray(out.iou)
@@ -60,25 +59,19 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
     return refine_fn
 
 
-def _set_scores(result: Estimate) -> np.ndarray:
-    """(B,) mean confidence of each set's kept slots."""
-    confidence = np.asarray(result.confidence) * np.asarray(result.keep)
-    return confidence.sum(1) / np.maximum(np.asarray(result.keep).sum(1), 1)
 
-
-def _best_set(result: Estimate) -> int:
-    return int(np.argmax(_set_scores(result)))
 
 
 def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,
                        scenes: str | Path, num_samples: int = 1, max_scenes: int | None = None,
                        refine_fn: Callable[[dict, Estimate], tuple[Estimate, np.ndarray]] | None = None,
                        num_points: int = 512, seed: int = 0, progress: bool = True,
-                       minutes: float | None = None) -> dict:
+                       minutes: float | None = None, threshold: float | None = None) -> dict:
     """The benchmark numbers over (up to ``max_scenes``) scenes of a folder, stopping after the scene in
     which ``minutes`` of wall time (compilation included) run out.
 
     refine_fn(record, estimate) -> (refined estimate, per-set scores (B,)): optional; the best-scoring set is used.
+    ``threshold``: the confidence threshold epsilon (default the config's), for renewal and keeping alike.
     Returns evaluate_scenes' numbers plus inference_s / refinement_s / total_s (mean per scene) and the
     paper's numbers and targets for comparison.
     """
@@ -98,7 +91,7 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
         record = {k: v[0] for k, v in batch.items()}
         args = (params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"])
         run = lambda: jax.block_until_ready(estimate(*args, config=config, key=jax.random.fold_in(key, i),  # noqa: E731
-                                                     num_samples=num_samples))
+                                                     num_samples=num_samples, threshold=threshold))
         if i == 0:  # compile outside the timings
             warm = run()
             if refine_fn is not None:
@@ -106,7 +99,7 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
         start = time.perf_counter()
         result = run()
         inference = time.perf_counter() - start
-        refinement, best = 0.0, _best_set(result)
+        refinement, best = 0.0, int(np.argmax(result.set_scores()))
         if refine_fn is not None:
             start = time.perf_counter()
             result, scores = refine_fn(record, result)
@@ -125,5 +118,6 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
     device = jax.devices()[0]
     return {**numbers, "inference_s": inference_s, "refinement_s": refinement_s,
             "total_s": inference_s + refinement_s, "num_samples": num_samples, "variant": config.variant,
+            "threshold": config.conf_threshold if threshold is None else threshold,
             "num_scenes_timed": len(times),
             "device": f"{device.platform}:{device.device_kind}", "paper": PAPER, "targets": TARGETS}

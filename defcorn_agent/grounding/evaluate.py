@@ -178,8 +178,9 @@ def evaluate_grounding(params, config: OricornConfig, clip: ClipLike, records: I
     }
 
 
-def estimator_states(weights: str | Path, seed: int = 0) -> EstimateFn:
-    """estimate_fn of DEF's estimator weights: one diffusion sample set, its kept slots."""
+def estimator_states(weights: str | Path, seed: int = 0, samples: int = 8) -> EstimateFn:
+    """estimate_fn of DEF's estimator weights: of ``samples`` diffusion sample sets the most confident one
+    (``Estimate.ranked``), its kept slots."""
     from defcorn_agent.estimator.diffusion import estimate
     from defcorn_agent.estimator.train import load_estimator
 
@@ -187,8 +188,9 @@ def estimator_states(weights: str | Path, seed: int = 0) -> EstimateFn:
 
     def estimate_fn(record: dict) -> tuple[ObjectState, np.ndarray]:
         result = estimate(params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"],
-                          config=config, key=jax.random.PRNGKey(seed + int(record["seed"])))
-        return jax.tree.map(lambda x: x[0], result.states), np.asarray(result.keep[0])
+                          config=config, key=jax.random.PRNGKey(seed + int(record["seed"])), num_samples=samples)
+        best = result.ranked(1)
+        return jax.tree.map(lambda x: x[0], best.states), np.asarray(best.keep[0])
 
     return estimate_fn
 
