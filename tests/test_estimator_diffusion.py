@@ -83,6 +83,18 @@ def test_suppress_duplicates_keeps_the_most_confident_of_close_slots():
     np.testing.assert_array_equal(diffusion.suppress_duplicates(centres, confidence, keep, 0.0), keep)
 
 
+def test_estimate_ranks_sets_by_the_mean_confidence_of_their_kept_slots():
+    confidence = np.array([[0.9, 0.2, 0.1], [0.6, 0.7, 0.0], [0.95, 0.0, 0.0]], np.float32)
+    keep = np.array([[True, True, False], [True, True, False], [False, False, False]])
+    states = jax.tree.map(lambda x: jnp.broadcast_to(jnp.arange(3.0).reshape(3, *([1] * x.ndim)), (3, *x.shape)),
+                          unflatten_state(jnp.zeros((3, CFG.state_dim)), CENTRE, CFG))
+    est = diffusion.Estimate(states, confidence, keep)
+    np.testing.assert_allclose(est.set_scores(), [0.55, 0.65, 0.0], rtol=1e-6)   # a set keeping nothing scores 0
+    best = est.ranked(2)
+    np.testing.assert_array_equal(best.keep, keep[[1, 0]])
+    np.testing.assert_array_equal(np.asarray(best.states.c)[:, 0, 0], [1.0, 0.0])
+
+
 def test_sampler_keeps_no_two_slots_within_the_nms_radius():
     est = run(jax.random.PRNGKey(0), threshold=-1.0, configs=CONFIGS)      # every slot is above the threshold
     for c, keep in zip(np.asarray(est.states.c), np.asarray(est.keep)):
