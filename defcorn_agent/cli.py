@@ -3,6 +3,7 @@
     defcorn-train oricorn --workdir runs/oricorn --minutes 8       # resumes from runs/oricorn/checkpoint
     defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
     defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
+    defcorn-train oricorn ... --coordinator host0:1234 --num-processes 2 --process-id 0   # several hosts
     defcorn-train clip --workdir runs/clip --data data/clip.npz --eval-data data/clip_test.npz --render 2000 --workers 8
     defcorn-train clip --workdir runs/clip --export assets/clip          # open_clip local-dir folder
     defcorn-eval  oricorn [--weights assets/oricorn] [--pairs 2048]
@@ -32,9 +33,25 @@ def _run_arguments(p: argparse.ArgumentParser, batch_size: int) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def _distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """Data-parallel JAX training: all local devices always; these join several processes / hosts."""
+    g = p.add_argument_group("several processes or hosts (jax.distributed; --batch-size is the global batch)")
+    g.add_argument("--coordinator", default=None,
+                   help="host:port of process 0 (or 'auto': SLURM / Open MPI detection; env DEFCORN_COORDINATOR)")
+    g.add_argument("--num-processes", type=int, default=None, help="env DEFCORN_NUM_PROCESSES")
+    g.add_argument("--process-id", type=int, default=None, help="this process, 0 .. N - 1 (env DEFCORN_PROCESS_ID)")
+
+
+def _initialize_distributed(args) -> None:
+    from defcorn_agent.parallel import initialize_distributed
+
+    initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+
+
 def _train_parser(sub) -> None:
     p = sub.add_parser("oricorn", help="pre-train oriCORN on generated object pairs")
     _run_arguments(p, batch_size=128)
+    _distributed_arguments(p)
     p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
     p.add_argument("--object-chunk", type=int, default=None,
@@ -46,6 +63,7 @@ def _train_parser(sub) -> None:
 def _estimator_train_parser(sub) -> None:
     p = sub.add_parser("estimator", help="train the DEF estimator on a defcorn-datagen scenes folder")
     _run_arguments(p, batch_size=16)
+    _distributed_arguments(p)
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
     p.add_argument("--variant", choices=("def", "detr3d", "nondm"), default="def")
@@ -61,6 +79,7 @@ def _train_estimator(args) -> dict:
 
     if args.export:
         return {"exported": str(export_estimator(args.workdir / "checkpoint", args.export))}
+    _initialize_distributed(args)
     oricorn_config = load_weights(args.oricorn_weights)[1]
     make = estimator_configs.small_config if args.model == "small" else estimator_configs.default_config
     nms = {"nms_radius": 0.0} if args.confidence_target == "matched" else {}
@@ -120,6 +139,7 @@ def _train_oricorn(args) -> dict:
 
     if args.export:
         return {"exported": str(export_weights(args.workdir / "checkpoint", args.export))}
+    _initialize_distributed(args)
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
                             shapes_per_category=args.shapes_per_category,
@@ -140,6 +160,7 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
     p.add_argument("--refine-stride", type=int, default=2, help="render masks on every stride-th pixel")
     p.add_argument("--refine-sets", type=int, default=None, help="refine only the most confident sets (default: all)")
+    p.add_argument("--threshold", type=float, default=None, help="confidence threshold epsilon (default: the config's)")
     p.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this budget runs out")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
@@ -155,7 +176,7 @@ def _eval_estimation(args) -> dict:
                               args.refine_stride, args.refine_sets)
                  if args.refine_steps else None)
     return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes,
-                              refine_fn, minutes=args.minutes)
+                              refine_fn, minutes=args.minutes, threshold=args.threshold)
 
 
 def _eval_oricorn(args) -> dict:

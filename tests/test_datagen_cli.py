@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from defcorn_env.datagen import cli
 from defcorn_env.datagen.scenes import default_scene_config, generate_scene_shard
 from defcorn_env.datagen.storage import DatasetError, load_manifest, missing_shards, read_shard, shard_path
 
+REPO = Path(__file__).resolve().parents[1]
 SCENE_ARGS = ["scenes", "--shards", "3", "--shard-size", "2", "--seed", "5", "--image-size", "32x48", "--no-progress"]
 
 
@@ -38,6 +40,27 @@ def test_killed_scene_generator_resumes_to_the_uninterrupted_result(tmp_path):
         assert set(got) == set(expected)
         for key in expected:
             np.testing.assert_array_equal(got[key], expected[key], err_msg=f"shard {i} key {key}")
+
+
+def test_ranks_share_a_folder_with_disjoint_shards_equal_to_one_rank(tmp_path):
+    args = ["scenes", "--shards", "3", "--shard-size", "1", "--seed", "5", "--image-size", "32x48", "--no-progress"]
+    shared, single = tmp_path / "ranks", tmp_path / "single"
+    procs = [subprocess.Popen([sys.executable, "-m", "defcorn_env.datagen.cli", *args, "--out", str(shared),
+                               "--rank", str(rank), "--world-size", "2"], cwd=REPO, stdout=subprocess.PIPE)
+             for rank in (0, 1)]
+    runs = [json.loads(proc.communicate(timeout=300)[0]) for proc in procs]
+    assert [proc.returncode for proc in procs] == [0, 0]
+    assert [run["this_run"]["shards_written"] for run in runs] == [[0, 2], [1]]  # concurrently, one folder
+    assert cli.main([*args, "--out", str(single)]) == 0
+    assert load_manifest(shared) == load_manifest(single)
+    for i in range(3):
+        got, expected = read_shard(shard_path(shared, i)), read_shard(shard_path(single, i))
+        assert set(got) == set(expected)
+        for key in expected:
+            np.testing.assert_array_equal(got[key], expected[key], err_msg=f"shard {i} key {key}")
+    assert cli.main([*args, "--out", str(shared), "--rank", "1", "--world-size", "2"]) == 0  # resumes: nothing left
+    with pytest.raises(SystemExit):
+        cli.main([*args, "--out", str(shared), "--rank", "2", "--world-size", "2"])
 
 
 def test_pairs_cli_writes_a_dataset_and_reports_its_balance(tmp_path, capsys):

@@ -4,7 +4,8 @@ import pytest
 
 from defcorn_env.datagen import storage
 from defcorn_env.datagen.storage import (
-    DatasetError, Manifest, ShardLoader, generate_shards, missing_shards, read_shard, shard_path, write_shard,
+    DatasetError, Manifest, ShardLoader, generate_shards, missing_shards, rank_shards, read_shard, shard_path,
+    write_shard,
 )
 
 MANIFEST = Manifest(kind="toy", seed=3, num_shards=5, shard_size=4, config={"size": (2, 3)})
@@ -89,3 +90,20 @@ def test_loader_streams_every_item_once_per_epoch(tmp_path):
     assert ordered.tolist() == list(range(18))  # the last partial batch is dropped
     endless = iter(ShardLoader(tmp_path, batch_size=8, keys=["x"], repeat=True))
     assert all(next(endless)["x"].shape == (8, 2, 3) for _ in range(7))
+
+
+def test_ranks_split_the_shards_and_keep_out_of_each_others_files(tmp_path):
+    assert rank_shards(range(5), 0, 2) == [0, 2, 4] and rank_shards(range(5), 1, 2) == [1, 3]
+    with pytest.raises(DatasetError, match="rank"):
+        rank_shards(range(5), 2, 2)
+    storage.open_dataset(tmp_path, MANIFEST)
+    mine, theirs = tmp_path / ".shard-00000.npz.998.tmp", tmp_path / ".shard-00001.npz.999.tmp"
+    for path in (mine, theirs):
+        path.write_bytes(b"half a shard")
+    report = generate_shards(tmp_path, MANIFEST, toy_shard, shards=rank_shards(range(5), 0, 2), progress=False)
+    assert report.shards_written == (0, 2, 4) and report.missing == 0
+    assert not mine.exists() and theirs.exists(), "rank 0 may be writing while rank 1 starts, and the reverse"
+    part = ShardLoader(tmp_path, 4, shuffle=False, device_put=False, part=(1, 2))  # a training process's share
+    assert part.shards == [2] and [b["id"].tolist() for b in part] == [list(range(8, 12))]
+    with pytest.raises(DatasetError, match="none for part 3 of 4"):
+        ShardLoader(tmp_path, 4, part=(3, 4))

@@ -16,16 +16,22 @@ from defcorn_env.datagen import cli
 TRAIN = EstimatorTrainConfig(batch_size=2, log_every=1, learning_rate=3e-3)
 
 
+def tiny_scene_data(root, scenes: int = 4):
+    """``root/oricorn``: random (untrained) small oriCORN weights, enough to make targets for a driver
+    test, never shipped; ``root/scenes``: one shard of ``scenes`` 16x28 scenes. Returns the weights folder."""
+    oricorn = oricorn_configs.small_config()
+    weights = save(root / "oricorn", init_params(jax.random.PRNGKey(0), oricorn),
+                   {"model": dataclasses.asdict(oricorn)}, step=0)
+    assert cli.main(["scenes", "--out", str(root / "scenes"), "--shards", "1", "--shard-size", str(scenes),
+                     "--image-size", "16x28", "--no-progress"]) == 0
+    return weights
+
+
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("def")
-    oricorn = oricorn_configs.small_config()
-    # Random (untrained) oriCORN weights: enough to make targets for a driver test, never shipped.
-    weights = save(root / "oricorn", init_params(jax.random.PRNGKey(0), oricorn),
-                   {"model": dataclasses.asdict(oricorn)}, step=0)
-    assert cli.main(["scenes", "--out", str(root / "scenes"), "--shards", "1", "--shard-size", "4",
-                     "--image-size", "16x28", "--no-progress"]) == 0
-    config = small_config(oricorn)
+    weights = tiny_scene_data(root)
+    config = small_config(oricorn_configs.small_config())
     first = train_estimator(root / "run", root / "scenes", minutes=5, max_steps=30, config=config, train=TRAIN,
                             oricorn_weights=weights, progress=False)
     return root, weights, config, first

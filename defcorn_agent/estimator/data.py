@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import encode_batch
 from defcorn_agent.oricorn.state import ObjectState
+from defcorn_agent.parallel import DataParallel
 
 _PASSED_THROUGH = ("rgb", "masks", "intrinsics", "extrinsics", "view_mask")
 _GROUND_TRUTH = ("points", "centroid", "rep_points", "object_mask")
@@ -57,11 +58,20 @@ def training_batch(records: dict, oricorn_params, oricorn_config: OricornConfig)
 
 
 def estimator_batches(folder: str | Path, batch_size: int, oricorn_params, oricorn_config: OricornConfig,
-                      seed: int = 0, shuffle: bool = True, repeat: bool = True) -> Iterator[dict]:
+                      seed: int = 0, shuffle: bool = True, repeat: bool = True,
+                      dp: DataParallel | None = None) -> Iterator[dict]:
     """Training batches streamed from a ``defcorn-datagen scenes`` folder (``ShardLoader``; ``repeat``
-    cycles forever with a new order each epoch)."""
+    cycles forever with a new order each epoch).
+
+    With an active ``dp`` (``defcorn_agent.parallel``), ``batch_size`` is this process's
+    share: each process reads its own shards, the records are split over the mesh before the targets
+    are encoded (so every device encodes its own scenes), and ``oricorn_params`` should be replicated.
+    """
     from defcorn_env.datagen import ShardLoader
 
-    loader = ShardLoader(folder, batch_size, keys=RECORD_KEYS, shuffle=shuffle, seed=seed, repeat=repeat)
+    parallel = dp is not None and dp.active
+    part = (jax.process_index(), jax.process_count()) if parallel else (0, 1)
+    loader = ShardLoader(folder, batch_size, keys=RECORD_KEYS, shuffle=shuffle, seed=seed, repeat=repeat,
+                         device_put=not parallel, part=part)
     for records in loader:
-        yield training_batch(records, oricorn_params, oricorn_config)
+        yield training_batch(dp.shard(records) if parallel else records, oricorn_params, oricorn_config)

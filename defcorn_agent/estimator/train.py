@@ -3,12 +3,14 @@
 Targets are oriCORN states of the true surface clouds, encoded with the given oriCORN weights
 (``defcorn_agent.estimator.data``); the loss is the recurrent (h = 4) x0-prediction set loss with
 Hungarian matching of ``defcorn_agent.estimator.losses``. A work folder holds ``checkpoint/`` and
-``metrics.jsonl``; calling ``train_estimator`` again on it resumes.
+``metrics.jsonl``; calling ``train_estimator`` again on it resumes. Over several devices (and
+processes) the scene batch is split over a device mesh and the state replicated (``defcorn_agent.parallel``).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
 from defcorn_agent.estimator.losses import create_train_state, make_train_step
+from defcorn_agent.parallel import DataParallel, to_host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +62,13 @@ def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
 
 def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_steps: int | None = None,
                     config: EstimatorConfig | None = None, train: EstimatorTrainConfig = EstimatorTrainConfig(),
-                    oricorn_weights: str | Path | None = None, progress: bool = True) -> dict:
-    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary."""
+                    oricorn_weights: str | Path | None = None, progress: bool = True,
+                    dp: DataParallel | None = None) -> dict:
+    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary.
+
+    ``train.batch_size`` is the global batch, split over ``dp`` (default: every device of every process);
+    only process 0 writes the checkpoint and metrics.
+    """
     from tqdm import tqdm
 
     from defcorn_agent.oricorn.weights import load_weights
@@ -83,27 +91,32 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
             raise CheckpointError(f"checkpoint {ckpt} was trained with another estimator config or oriCORN weights")
         state, meta = restore(ckpt, state)
         step = int(meta["step"])
-    train_step = build_train_step(config, train)
-    batches = estimator_batches(data, train.batch_size, oricorn_params, oricorn_config, seed=train.seed + step)
+    dp = dp or DataParallel.create()
+    state, train_step = dp.replicate(state), dp.jit_replicated(build_train_step(config, train))
+    batches = estimator_batches(data, dp.local_batch_size(train.batch_size), dp.replicate(oricorn_params),
+                                oricorn_config, seed=train.seed + step, dp=dp)
     key = jax.random.PRNGKey(train.seed + 1)
     first, metrics_row = step, {}
     start = last_ckpt = time.perf_counter()
-    with (workdir / "metrics.jsonl").open("a") as log, \
-            tqdm(desc=f"DEF ({config.variant})", unit="step", initial=step, total=max_steps, disable=not progress) as bar:
-        while (max_steps is None or step < max_steps) and time.perf_counter() - start < 60 * minutes:
-            state, metrics = train_step(state, next(batches), jax.random.fold_in(key, step))
+    with (workdir / "metrics.jsonl" if dp.is_main else Path(os.devnull)).open("a") as log, \
+            tqdm(desc=f"DEF ({config.variant})", unit="step", initial=step, total=max_steps,
+                 disable=not (progress and dp.is_main)) as bar:
+        while (max_steps is None or step < max_steps) and not dp.agree(time.perf_counter() - start >= 60 * minutes):
+            state, metrics = train_step(state, next(batches), dp.replicate(jax.random.fold_in(key, step)))
             step += 1
             bar.update(1)
             if step % train.log_every == 0 or step == max_steps:
-                metrics_row = {k: jax.device_get(v).tolist() for k, v in metrics.items()}
+                metrics_row = {k: v.tolist() for k, v in to_host(metrics).items()}
                 log.write(json.dumps({"step": step, "time": time.time(), **metrics_row}) + "\n")
                 log.flush()
                 bar.set_postfix(loss=f"{metrics_row['loss']:.3f}")
             if time.perf_counter() - last_ckpt > 60 * train.checkpoint_minutes:
-                save(ckpt, state, meta_config, step)
+                if dp.is_main:
+                    save(ckpt, to_host(state), meta_config, step)
                 last_ckpt = time.perf_counter()
     seconds = time.perf_counter() - start
-    save(ckpt, state, meta_config, step)
+    if dp.is_main:
+        save(ckpt, to_host(state), meta_config, step)
     return {"step": step, "steps_this_run": step - first, "seconds": seconds,
             "scenes_per_s": (step - first) * train.batch_size / max(seconds, 1e-9), "last_metrics": metrics_row}
 

@@ -7,6 +7,9 @@ from the TEST split: shapes the model never saw.
 
 A work folder holds ``checkpoint/`` (``defcorn_agent.checkpoint``) and ``metrics.jsonl``; calling
 ``pretrain`` again on it resumes from the checkpoint.
+
+Data parallel (``defcorn_agent.parallel``): over several devices the generated global batch comes out
+split over the mesh and the train step runs on every device's rows; on one device nothing changes.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import numpy as np
 from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
+from defcorn_agent.parallel import DataParallel, to_host
 
 #: Accuracies of the official oriCORN after about a week on one RTX 3090, and this project's targets.
 OFFICIAL_REFERENCE = {"occ_acc": 0.845, "col_acc": 0.905, "ray_acc": 0.965}
@@ -33,6 +37,7 @@ EVAL_SEED = 1_000_003  # the held-out pairs never share a key with training batc
 class PretrainConfig:
     """How to train (the model itself is an ``OricornConfig``).
 
+    eval_pairs: held-out pairs per evaluation (0: no evaluation).
     eval_split: the library split of the held-out pairs ("test": shapes never trained on).
     shapes_per_category: cap on library shapes per category in the pools (None: the whole split).
     pair_overrides: ``PairConfig`` fields to change (e.g. {"num_occ_queries": 128}).
@@ -62,37 +67,54 @@ def _pool(split: str, config: PretrainConfig):
     return build_shape_pool(split=split, max_library_shapes_per_category=config.shapes_per_category)
 
 
-def online_batches(config: PretrainConfig, start_step: int, split: str = "train") -> Iterator[dict]:
-    """Fresh generated batches; step i uses fold_in(PRNGKey(seed), i), so a resumed run continues the stream."""
+def pair_generator(config: PretrainConfig, split: str, batch_size: int, dp: DataParallel | None = None):
+    """``generate(key) -> batch``: ``make_pair_batch`` on ``split``'s pool. With an active ``dp`` the same
+    global batch comes out split over its devices (the key and pool replicated, so every process agrees)."""
     from defcorn_env.datagen.pairs import make_pair_batch
 
-    arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, config.batch_size)
+    arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, batch_size)
+    if dp is None or not dp.active:
+        return lambda key: make_pair_batch(key, arrays, pair_config)
+    dp.local_batch_size(batch_size)
+    arrays, generate = dp.replicate(arrays), dp.jit_sharded(make_pair_batch, static_argnames=("config",))
+    return lambda key: generate(dp.replicate(key), arrays, config=pair_config)
+
+
+def online_batches(config: PretrainConfig, start_step: int, split: str = "train",
+                   dp: DataParallel | None = None) -> Iterator[dict]:
+    """Fresh generated batches; step i uses fold_in(PRNGKey(seed), i), so a resumed run continues the stream."""
+    generate = pair_generator(config, split, config.batch_size, dp)
     key, step = jax.random.PRNGKey(config.seed), start_step
     while True:
-        yield make_pair_batch(jax.random.fold_in(key, step), arrays, pair_config)
+        yield generate(jax.random.fold_in(key, step))
         step += 1
 
 
-def shard_batches(folder: str | Path, config: PretrainConfig, start_step: int) -> Iterator[dict]:
-    """Batches streamed from a ``defcorn-datagen pairs`` folder, cycling with a new order each epoch."""
+def shard_batches(folder: str | Path, config: PretrainConfig, start_step: int,
+                  dp: DataParallel | None = None) -> Iterator[dict]:
+    """Batches streamed from a ``defcorn-datagen pairs`` folder, cycling with a new order each epoch
+    (with several processes each reads its own shards: ``ShardLoader(part=...)``)."""
     from defcorn_env.datagen import ShardLoader
 
-    return iter(ShardLoader(folder, config.batch_size, seed=config.seed + start_step, repeat=True))
+    if dp is None or not dp.active:
+        return iter(ShardLoader(folder, config.batch_size, seed=config.seed + start_step, repeat=True))
+    return map(dp.shard, ShardLoader(folder, dp.local_batch_size(config.batch_size), seed=config.seed + start_step,
+                                     repeat=True, device_put=False, part=(jax.process_index(), jax.process_count())))
 
 
-def held_out_pairs(config: PretrainConfig, num_pairs: int, split: str = "test", batch_size: int = 128) -> list[dict]:
+def held_out_pairs(config: PretrainConfig, num_pairs: int, split: str = "test", batch_size: int = 128,
+                   dp: DataParallel | None = None) -> list[dict]:
     """A fixed, seeded list of labelled pair batches from ``split`` (the same on every call)."""
-    from defcorn_env.datagen.pairs import make_pair_batch
-
     batch_size = min(batch_size, num_pairs)
-    arrays, pair_config = _pool(split, config).arrays(), _pair_config(config, batch_size)
-    key = jax.random.PRNGKey(EVAL_SEED)
-    return [make_pair_batch(jax.random.fold_in(key, i), arrays, pair_config) for i in range(num_pairs // batch_size)]
+    generate, key = pair_generator(config, split, batch_size, dp), jax.random.PRNGKey(EVAL_SEED)
+    return [generate(jax.random.fold_in(key, i)) for i in range(num_pairs // batch_size)]
 
 
 def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[str, float]:
-    """Mean metrics of ``eval_step`` over equally sized batches."""
-    rows = [jax.device_get(eval_step(params, b, model_config)) for b in batches]
+    """Mean metrics of ``eval_step`` over equally sized batches ({} for none)."""
+    rows = [to_host(eval_step(params, b, model_config)) for b in batches]
+    if not rows:
+        return {}
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
@@ -110,10 +132,12 @@ def restore_or_create(folder: Path, model_config: OricornConfig, seed: int) -> t
 
 def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
              config: PretrainConfig = PretrainConfig(), model_config: OricornConfig | None = None,
-             data: str | Path | None = None, progress: bool = True) -> dict:
+             data: str | Path | None = None, progress: bool = True, dp: DataParallel | None = None) -> dict:
     """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint.
 
-    Returns a summary: steps, pairs/s, the last training metrics and the held-out evaluation.
+    ``config.batch_size`` is the global batch, split over ``dp`` (default: every device of every
+    process); only process 0 writes the checkpoint and metrics. Returns a summary: steps, pairs/s
+    (global), the last training metrics and the held-out evaluation.
     """
     from tqdm import tqdm
 
@@ -121,41 +145,48 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     workdir.mkdir(parents=True, exist_ok=True)
     ckpt = workdir / "checkpoint"
     model_config = model_config or default_config()
+    dp = dp or DataParallel.create()
     state, step = restore_or_create(ckpt, model_config, config.seed)
+    state, step_fn = dp.replicate(state), dp.jit_replicated(train_step)
     meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
-    batches = shard_batches(data, config, step) if data else online_batches(config, step)
-    eval_set = held_out_pairs(config, config.eval_pairs, split=config.eval_split)
-    log = (workdir / "metrics.jsonl").open("a")
+    batches = shard_batches(data, config, step, dp) if data else online_batches(config, step, dp=dp)
+    eval_set = held_out_pairs(config, config.eval_pairs, split=config.eval_split, dp=dp) if config.eval_pairs else []
+    log = (workdir / "metrics.jsonl").open("a") if dp.is_main else None
 
     def record(kind: str, values: dict) -> None:
-        log.write(json.dumps({"kind": kind, "step": step, "time": time.time(), **values}) + "\n")
-        log.flush()
+        if log is not None:
+            log.write(json.dumps({"kind": kind, "step": step, "time": time.time(), **values}) + "\n")
+            log.flush()
 
     start = last_ckpt = time.perf_counter()
     first_step, train_metrics, evaluation = step, {}, {}
-    bar = tqdm(desc="oriCORN pre-training", unit="step", initial=step, total=max_steps, disable=not progress)
-    while (max_steps is None or step < max_steps) and time.perf_counter() - start < 60 * minutes:
-        state, metrics = train_step(state, next(batches))
+    bar = tqdm(desc="oriCORN pre-training", unit="step", initial=step, total=max_steps,
+               disable=not (progress and dp.is_main))
+    while (max_steps is None or step < max_steps) and not dp.agree(time.perf_counter() - start >= 60 * minutes):
+        state, metrics = step_fn(state, next(batches))
         step += 1
         bar.update(1)
         if step % config.log_every == 0:
-            train_metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            train_metrics = {k: float(v) for k, v in to_host(metrics).items()}
             rate = (step - first_step) * config.batch_size / (time.perf_counter() - start)
             record("train", {**train_metrics, "pairs_per_s": rate})
             bar.set_postfix(loss=f"{train_metrics['loss']:.3f}", occ=f"{train_metrics['occ_acc']:.3f}",
                             col=f"{train_metrics['col_acc']:.3f}")
-        if step % config.eval_every == 0:
+        if eval_set and step % config.eval_every == 0:
             evaluation = evaluate(state.params, model_config, eval_set)
             record("eval", evaluation)
         if time.perf_counter() - last_ckpt > 60 * config.checkpoint_minutes:
-            save(ckpt, state, meta_config, step)
+            if dp.is_main:
+                save(ckpt, to_host(state), meta_config, step)
             last_ckpt = time.perf_counter()
     bar.close()
     seconds = time.perf_counter() - start
     evaluation = evaluate(state.params, model_config, eval_set)
-    record("eval", evaluation)
-    save(ckpt, state, meta_config, step, eval=evaluation)
-    log.close()
+    if evaluation:
+        record("eval", evaluation)
+    if dp.is_main:
+        save(ckpt, to_host(state), meta_config, step, eval=evaluation)
+        log.close()
     return {"step": step, "steps_this_run": step - first_step, "seconds": seconds,
             "pairs_per_s": (step - first_step) * config.batch_size / max(seconds, 1e-9),
             "train": train_metrics, "eval_test_split": evaluation}

@@ -4,7 +4,9 @@
     defcorn-datagen scenes --out data/scenes --shards 16 --shard-size 64 --workers 8
     defcorn-datagen report data/pairs
 
-Every run resumes: shards already in --out are kept, the missing ones are written.
+Every run resumes: shards already in --out are kept, the missing ones are written. Several processes
+or hosts share the work with --rank R --world-size W (one command per rank, the same folder):
+rank R writes shards R, R + W, ..., and each shard is the same whatever the world size.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from defcorn_env.datagen.storage import (
-    GenerationReport, Manifest, generate_shards, load_manifest, read_shard, shard_complete, shard_path,
+    GenerationReport, Manifest, generate_shards, load_manifest, rank_shards, read_shard, shard_complete, shard_path,
 )
 
 
@@ -50,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--split", choices=("train", "test"), default="train", help="object library split")
         p.add_argument("--minutes", type=float, default=None, help="stop after the shard in which this runs out")
+        p.add_argument("--rank", type=int, default=0, help="this process's rank: writes shards rank, rank + W, ...")
+        p.add_argument("--world-size", type=_positive, default=1, help="W, the number of generator processes")
         p.add_argument("--no-progress", action="store_true")
     pairs = sub.choices["pairs"]
     pairs.add_argument("--batch-size", type=_positive, default=None, help="pairs per jitted batch")
@@ -113,14 +117,18 @@ def summarise(folder: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.command == "report":
         print(json.dumps(summarise(args.folder), indent=2))
         return 0
+    if not 0 <= args.rank < args.world_size:
+        parser.error(f"--rank must be in [0, --world-size), got {args.rank} of {args.world_size}")
     manifest, make_shard, close = (_pair_job if args.command == "pairs" else _scene_job)(args)
     try:
-        report: GenerationReport = generate_shards(args.out, manifest, make_shard, minutes=args.minutes,
-                                                   unit=args.command, progress=not args.no_progress)
+        report: GenerationReport = generate_shards(
+            args.out, manifest, make_shard, minutes=args.minutes, unit=args.command, progress=not args.no_progress,
+            shards=rank_shards(range(args.shards), args.rank, args.world_size))
     finally:
         if close is not None:
             close()

@@ -8,7 +8,8 @@ A dataset is a folder::
 
 Each shard is a pure function of (manifest, shard index), so a generator killed mid-run and
 started again writes exactly the missing shards; a shard appears under its final name only once
-it is complete (written to a temporary name, then renamed).
+it is complete (written to a temporary name, then renamed). Several generator processes (ranks)
+share one folder: rank r of W writes shards r, r + W, r + 2W, ... (``rank_shards``).
 """
 from __future__ import annotations
 
@@ -68,6 +69,13 @@ def shard_path(root: str | Path, index: int) -> Path:
     return Path(root) / f"shard-{index:05d}.npz"
 
 
+def rank_shards(indices: Sequence[int], rank: int, world_size: int) -> list[int]:
+    """The part of ``indices`` that process ``rank`` of ``world_size`` handles: every world_size-th, from rank."""
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise DatasetError(f"need 0 <= rank < world size, got rank {rank} of {world_size}")
+    return list(indices)[rank::world_size]
+
+
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -111,8 +119,9 @@ def shard_complete(path: Path) -> bool:
         return False
 
 
-def open_dataset(root: str | Path, manifest: Manifest) -> Path:
-    """Create `root` with `manifest`, or check that an existing one matches it (resume).
+def open_dataset(root: str | Path, manifest: Manifest, shards: Sequence[int] | None = None) -> Path:
+    """Create `root` with `manifest`, or check that an existing one matches it (resume), and delete the
+    temporary files left by killed writers of `shards` (default: all; other ranks' stay untouched).
 
     Raises DatasetError if `root` holds a different dataset (other kind, seed, config or sizes).
     """
@@ -126,8 +135,10 @@ def open_dataset(root: str | Path, manifest: Manifest) -> Path:
                                f"{existing.num_shards}x{existing.shard_size}); use a new folder")
     else:
         _atomic_write(path, lambda tmp: tmp.write_text(manifest.to_json()))
-    for stale in root.glob(".shard-*.tmp"):
-        stale.unlink(missing_ok=True)
+    mine = None if shards is None else {shard_path(root, i).name for i in shards}
+    for stale in root.glob(".shard-*.npz.*.tmp"):  # ".<shard name>.<pid>.tmp" of _atomic_write
+        if mine is None or stale.name[1:stale.name.index(".npz") + 4] in mine:
+            stale.unlink(missing_ok=True)
     return root
 
 
@@ -147,9 +158,10 @@ def missing_shards(root: str | Path, manifest: Manifest, shards: Sequence[int] |
 @dataclass(frozen=True)
 class GenerationReport:
     written: int          # shards written by this call
-    missing: int          # shards still missing afterwards
+    missing: int          # shards (of those asked for) still missing afterwards
     seconds: float
     items_per_second: float
+    shards_written: tuple[int, ...] = ()
 
 
 def generate_shards(
@@ -167,20 +179,20 @@ def generate_shards(
     """
     from tqdm import tqdm
 
-    root = open_dataset(root, manifest)
+    root = open_dataset(root, manifest, shards)
     todo = missing_shards(root, manifest, shards)
-    start, written = time.perf_counter(), 0
+    start, written = time.perf_counter(), []
     with tqdm(total=len(todo) * manifest.shard_size, unit=unit, unit_scale=True, disable=not progress,
               desc=f"{manifest.kind} -> {root.name}") as bar:
         for index in todo:
             write_shard(shard_path(root, index), make_shard(index))
-            written += 1
+            written.append(index)
             bar.update(manifest.shard_size)
             if minutes is not None and time.perf_counter() - start >= 60 * minutes:
                 break
     seconds = time.perf_counter() - start
-    return GenerationReport(written, len(todo) - written, seconds,
-                            written * manifest.shard_size / max(seconds, 1e-9))
+    return GenerationReport(len(written), len(todo) - len(written), seconds,
+                            len(written) * manifest.shard_size / max(seconds, 1e-9), tuple(written))
 
 
 class ShardLoader:
@@ -193,18 +205,21 @@ class ShardLoader:
         root: dataset folder; batch_size: items per batch; keys: arrays to load (default all);
         shuffle/seed: shuffling; repeat: cycle forever (a new order each epoch);
         buffer_shards: shards mixed together when shuffling; device_put: yield jax arrays
-        (False: numpy).
+        (False: numpy); part: (rank, world size): read only ``rank_shards`` of the complete shards
+        (each training process its own).
     """
 
     def __init__(self, root: str | Path, batch_size: int, keys: Sequence[str] | None = None,
                  shuffle: bool = True, seed: int = 0, repeat: bool = False, buffer_shards: int = 2,
-                 device_put: bool = True):
+                 device_put: bool = True, part: tuple[int, int] = (0, 1)):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.root, self.manifest = Path(root), load_manifest(root)
-        self.shards = [i for i in range(self.manifest.num_shards) if shard_complete(shard_path(root, i))]
+        complete = [i for i in range(self.manifest.num_shards) if shard_complete(shard_path(root, i))]
+        self.shards = rank_shards(complete, *part)
         if not self.shards:
-            raise DatasetError(f"{root} has no complete shards yet")
+            raise DatasetError(f"{root} has no complete shards yet" if not complete else
+                               f"{root} has {len(complete)} complete shards: none for part {part[0]} of {part[1]}")
         self.batch_size, self.keys, self.shuffle = batch_size, keys, shuffle
         self.seed, self.repeat, self.buffer_shards, self.device_put = seed, repeat, buffer_shards, device_put
 
