@@ -1,5 +1,6 @@
-"""defcorn_agent: the DEF-oriCORN agent (oriCORN, DEF estimator, grounding, planning).
+"""defcorn_agent: the DEF-oriCORN agent (oriCORN, DEF estimator, grounding, planning) and its demo.
 
-Not implemented yet: this package is a placeholder so that the project layout is final. It may
-import the env's public conventions (``defcorn_env.conventions``) and nothing private.
+``defcorn_agent.agent.DefCornAgent`` turns a ``defcorn/PickPlace-v0`` observation into the env's actions;
+``defcorn-demo`` (``defcorn_agent.demo``) runs one episode with a report. The package imports the env's
+public conventions (``defcorn_env.conventions``, task constants) and nothing private.
 """

@@ -18,7 +18,10 @@ OBS_INTRINSICS = "intrinsics"
 OBS_EXTRINSICS = "extrinsics"
 OBS_COMMAND = "command"
 OBS_QPOS = "qpos"
-OBSERVATION_KEYS = (OBS_IMAGES, OBS_INTRINSICS, OBS_EXTRINSICS, OBS_COMMAND, OBS_QPOS)
+OBS_BOXES = "boxes"  # (MAX_BOXES, 6) centre + half-sizes of the known static furniture; zero rows unused
+OBS_ROBOT_BASE = "robot_base"  # (3,) world position of the robot's base (a calibrated robot knows it)
+OBSERVATION_KEYS = (OBS_IMAGES, OBS_INTRINSICS, OBS_EXTRINSICS, OBS_COMMAND, OBS_QPOS, OBS_BOXES, OBS_ROBOT_BASE)
+"""The keys of a ``defcorn/PickPlace-v0`` observation."""
 
 # Columns: the OpenCV camera axes expressed in MuJoCo's camera axes (x same, y and z flipped).
 _MUJOCO_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 from pathlib import Path
 
 import defcorn_env  # noqa: F401  (MUJOCO_GL before mujoco)
@@ -26,11 +25,11 @@ import numpy as np  # noqa: E402
 from defcorn_agent.estimator import config as estimator_configs  # noqa: E402
 from defcorn_agent.estimator import model  # noqa: E402
 from defcorn_agent.estimator.diffusion import estimate  # noqa: E402
-from defcorn_agent.estimator.render import render_masks  # noqa: E402
 from defcorn_agent.estimator.train import load_estimator  # noqa: E402
 from defcorn_agent.oricorn import config as oricorn_configs  # noqa: E402
-from defcorn_agent.oricorn.model import init_params, ray  # noqa: E402
+from defcorn_agent.oricorn.model import init_params  # noqa: E402
 from defcorn_agent.oricorn.weights import load_weights  # noqa: E402
+from defcorn_agent.visualize import draw_states, foregrounds, slot_colours  # noqa: E402
 from defcorn_env.datagen.scenes import default_scene_config, generate_scene_record  # noqa: E402
 
 
@@ -67,12 +66,11 @@ def main(argv: list[str] | None = None) -> Path:
     rgb, intr, extr = record["rgb"][:views], record["intrinsics"][:views], record["extrinsics"][:views]
     result = estimate(params, rgb, intr, extr, config=config, key=jax.random.PRNGKey(args.seed),
                       num_samples=args.samples, threshold=args.threshold)
-    ray_fn = functools.partial(ray, oricorn_params, config=oricorn_config)
     h, w = config.image_size
-    masks = jax.vmap(lambda s, k: render_masks(ray_fn, s, k, intr, extr, h, w).foreground)(result.states, result.keep)
+    masks = foregrounds(oricorn_params, oricorn_config, result.states, result.keep, intr, extr, h, w)
 
     fig, axes = plt.subplots(args.samples + 1, views, figsize=(2.6 * views, 1.6 * (args.samples + 1)), squeeze=False)
-    colours = plt.cm.tab20(np.linspace(0, 1, config.num_slots))
+    colours = slot_colours(config.num_slots)
     for v in range(views):
         axes[0, v].imshow(rgb[v])
         axes[0, v].imshow(np.ma.masked_equal(record["masks"][v], 0), cmap="tab10", alpha=0.4, vmin=0, vmax=10)
@@ -81,12 +79,7 @@ def main(argv: list[str] | None = None) -> Path:
             ax = axes[b + 1, v]
             ax.imshow(rgb[v])
             ax.imshow(np.asarray(masks[b, v]), cmap="magma", alpha=0.45, vmin=0, vmax=1)
-            for k in np.flatnonzero(np.asarray(result.keep[b])):
-                uv, depth = model.project_points(result.states.p[b, k], intr[v], extr[v])
-                c_uv, _ = model.project_points(result.states.c[b, k][None], intr[v], extr[v])
-                front = np.asarray(depth) > 0
-                ax.scatter(*np.asarray(uv)[front].T, s=3, color=colours[k])
-                ax.scatter(*np.asarray(c_uv).T, s=20, marker="x", color=colours[k])
+            draw_states(ax, jax.tree.map(lambda x: x[b], result.states), result.keep[b], intr[v], extr[v], colours)
             ax.set_title(f"sample {b}: {int(result.keep[b].sum())} objects", fontsize=7)
     for ax in axes.ravel():
         ax.set_xlim(0, w)

@@ -32,6 +32,7 @@ from defcorn_agent.grounding.ground import GroundingConfig, ground_command  # no
 from defcorn_agent.oricorn import config as oricorn_configs  # noqa: E402
 from defcorn_agent.oricorn.model import init_params  # noqa: E402
 from defcorn_agent.oricorn.weights import load_weights  # noqa: E402
+from defcorn_agent.visualize import score_bars  # noqa: E402
 from defcorn_env.datagen.scenes import default_scene_config, generate_scene_record  # noqa: E402
 
 
@@ -97,11 +98,8 @@ def main(argv: list[str] | None = None) -> Path:
                              vmin=lo, vmax=hi, alpha=0.9)
             pooled[v].contour(grounded.ownership[v] == chosen[t] + 1, levels=[0.5], colors="cyan", linewidths=0.8)
             pooled[v].set_title(f"f_{args.method} owners, coloured by score", fontsize=7)
-        bars = np.where(np.isfinite(scores[slots]), scores[slots], lo)
-        pooled[views].barh(range(len(slots)), bars, color=["cyan" if k == chosen[t] else "grey" for k in slots])
-        pooled[views].set_yticks(range(len(slots)), [f"{k}: {names[k]}" for k in slots], fontsize=6)
-        pooled[views].set_title(f"scores for {phrase!r}", fontsize=7)
-        pooled[views].tick_params(axis="x", labelsize=6)
+        pick = int(np.flatnonzero(slots == chosen[t])[0]) if chosen[t] in slots else None
+        score_bars(pooled[views], scores[slots], [f"{k}: {names[k]}" for k in slots], pick, f"scores for {phrase!r}")
         dense[views].axis("off")
     for ax in axes[:, :views].ravel():
         ax.set_xticks([])

@@ -29,13 +29,13 @@ from defcorn_agent.oricorn.model import init_params  # noqa: E402
 from defcorn_agent.oricorn.weights import load_weights  # noqa: E402
 from defcorn_agent.planning.collision import CollisionChecker, make_obstacles  # noqa: E402
 from defcorn_agent.planning.errors import PlanningError  # noqa: E402
-from defcorn_agent.planning.grasp import GraspConfig, plan_grasp, segment_points  # noqa: E402
+from defcorn_agent.planning.grasp import GraspConfig, plan_grasp  # noqa: E402
 from defcorn_agent.planning.ik import PandaIK  # noqa: E402
 from defcorn_agent.planning.latent_robot import build_latent_robot  # noqa: E402
 from defcorn_agent.planning.motion import plan_motion  # noqa: E402
 from defcorn_agent.planning.scene import oracle_states, split_boxes, true_objects  # noqa: E402
+from defcorn_agent.visualize import draw_grasp, draw_path  # noqa: E402
 from defcorn_env import robot  # noqa: E402
-from defcorn_env.conventions import project  # noqa: E402
 from defcorn_env.render import SceneRenderer  # noqa: E402
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION  # noqa: E402
 from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS, densify  # noqa: E402
@@ -55,12 +55,6 @@ def _view(built, data, renderer: SceneRenderer, camera: str):
     mujoco.mj_forward(built.model, data)
     views = renderer.render(data, [camera])
     return views.rgb[0], views.intrinsics[0], views.extrinsics[0]
-
-
-def _trace(ax, points, intr, extr, **style):
-    uv, depth = project(points, intr, extr)
-    uv = uv[depth > 0]
-    ax.plot(uv[:, 0], uv[:, 1], **style)
 
 
 def motion_row(axes, params, config, args) -> str:
@@ -91,9 +85,7 @@ def motion_row(axes, params, config, args) -> str:
         data.qpos[built.arm_qpos] = nodes[i]
         rgb, intr, extr = _view(built, data, renderer, built.camera_names[0])
         ax.imshow(rgb)
-        _trace(ax, trace, intr, extr, color="yellow", lw=1.2)
-        for point, colour in ((trace[0], "lime"), (trace[-1], "red"), (trace[i], "white")):
-            _trace(ax, point[None], intr, extr, marker="o", ms=5, color=colour, lw=0)
+        draw_path(ax, trace, i, intr, extr)
         ax.set_title(f"node {i} / {len(nodes) - 1}", fontsize=7)
     renderer.close()
     env.close()
@@ -109,9 +101,8 @@ def grasp_row(ax, params, config, args):
     k = int(np.argmin(np.linalg.norm(objects.centroids - obs[OBS_TARGET_POSITION], axis=1)))
     renderer = SceneRenderer(built.model, H, W, built.geom_instance)
     latent = build_latent_robot(params, config, env.scene.robot_base)
-    grasp = GraspConfig(num_samples=args.grasp_samples, target_check=args.target_check)
-    blocking = obstacles.without([k]) if args.target_check == "occ" else obstacles
-    approach = CollisionChecker(params, config, latent, blocking)
+    grasp = GraspConfig(num_samples=args.grasp_samples, gripper_check=args.gripper_check)
+    approach = CollisionChecker(params, config, latent, obstacles.without([k]))  # the gripper: plan_grasp checks it
     try:
         chosen = plan_grasp(params, config, latent, obstacles, [k], float(objects.radius[k]),
                             PandaIK(env.scene.robot_base), obs["qpos"][:7], grasp, approach)
@@ -123,14 +114,9 @@ def grasp_row(ax, params, config, args):
         data.qpos[built.arm_qpos] = chosen.configurations["grasp"]
         rgb, intr, extr = _view(built, data, renderer, built.camera_names[0])
         ax.imshow(rgb)
-        pose = np.asarray(chosen.pose)
-        segment = np.asarray(segment_points(pose[None, :3, :3], pose[None, :3, 3], 20))[0]
-        _trace(ax, segment, intr, extr, color="cyan", lw=1.5)
-        for point, normal in zip(chosen.contacts, chosen.normals):
-            _trace(ax, np.stack([point, point + 0.04 * normal]), intr, extr, color="magenta", lw=1.5)
-            _trace(ax, point[None], intr, extr, marker="o", ms=5, color="magenta", lw=0)
+        draw_grasp(ax, chosen.pose, chosen.contacts, chosen.normals, intr, extr)
         ax.set_title(f"{env.command.text}  grasp score {chosen.score:.2f} "
-                     f"({chosen.collision_free} free of the best {GraspConfig.keep})", fontsize=7, loc="left")
+                     f"({chosen.collision_free} free of the best {grasp.keep})", fontsize=7, loc="left")
     renderer.close()
     env.close()
 
@@ -142,8 +128,8 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--grasp-samples", type=int, default=8192)
-    parser.add_argument("--target-check", choices=("col", "occ"), default="occ",
-                        help="gripper vs target by f_col (paper) or f_occ probes (default: the shipped f_col cannot)")
+    parser.add_argument("--gripper-check", choices=("col", "occ"), default="occ",
+                        help="open gripper vs objects by f_col (paper) or f_occ at its surface points (default)")
     parser.add_argument("--out", type=Path, default=Path("report/plan.png"))
     args = parser.parse_args(argv)
     if args.untrained:

@@ -2,3 +2,21 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def small_agent_config():
+    """An AgentConfig small enough for CPU tests (few grasp samples and RRT iterations, 2 diffusion sets)."""
+    from defcorn_agent.agent import AgentConfig
+    from defcorn_agent.grounding.ground import GroundingConfig
+    from defcorn_agent.perception import PerceptionConfig
+    from defcorn_agent.planning.grasp import GraspConfig
+    from defcorn_agent.planning.motion import MotionConfig
+
+    return AgentConfig(grasp=GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15),
+                       motion=MotionConfig(max_iters=100, max_seconds=5.0, shortcut_rounds=1), check_chunks=(32,),
+                       grounding=GroundingConfig(stride=2),
+                       perception=PerceptionConfig(num_samples=2, hypotheses=2, refine_steps=0))

@@ -1,5 +1,7 @@
-"""The examples: contact sheet (the README's main command until the agent lands), estimation and grounding pictures."""
+"""The examples: contact sheet, estimation and grounding pictures."""
 import defcorn_env  # noqa: F401
+# open_clip before any GL context: its torch import chain loads triton, which crashes once EGL is current.
+import defcorn_agent.grounding.clip  # noqa: F401,E402
 
 import importlib.util
 import json

@@ -64,11 +64,25 @@ def test_check_env_passes():
 def test_observation_matches_space_and_hides_ground_truth(env):
     obs, info = env.reset(seed=5)
     assert env.observation_space.contains(obs)
-    assert set(obs) == {"images", "intrinsics", "extrinsics", "command", "qpos"}
+    assert set(obs) == {"images", "intrinsics", "extrinsics", "command", "qpos", "boxes", "robot_base"}
+    np.testing.assert_allclose(obs["robot_base"], env.scene.robot_base)
+    assert np.count_nonzero(np.any(obs["boxes"][:, 3:] > 0, axis=1)) == len(env.scene.boxes)
     assert obs["images"].shape == (2, 64, 64, 3) and obs["images"].dtype == np.uint8
     assert info["masks"].shape == (2, 64, 64)
     assert info["object_poses"].shape == (len(info["categories"]), 7)
     assert obs["command"] == info["command"]["text"]
+
+
+def test_a_given_command_replaces_the_sampled_one(env):
+    from defcorn_env.errors import InvalidSceneError
+    from defcorn_env.tasks.commands import Command
+
+    _, info = env.reset(seed=5)
+    command = Command("Fetch the thing.", "fetch", 0, "the thing", None, None, None)
+    obs, info = env.reset(seed=5, options={"scene": env.scene, "command": command.to_dict()})
+    assert obs["command"] == "Fetch the thing." and info["command"]["target_index"] == 0
+    with pytest.raises(InvalidSceneError, match="names object 9"):
+        env.reset(seed=5, options={"command": Command("Fetch it.", "fetch", 9, "it", None, None, None)})
 
 
 def test_same_seed_same_scene_images_and_command():

@@ -20,6 +20,10 @@ class CommandError(ValueError):
     """A command that matches none of the supported forms (the message lists them)."""
 
 
+class UnknownPhraseError(CommandError):
+    """An object phrase with words the grounding model does not know (the message lists the known ones)."""
+
+
 _FETCH_VERBS = ("give me", "fetch me", "bring me", "get me", "hand me", "fetch")
 _PLACE_VERBS = ("place", "move", "put")
 RELATION_PHRASES: dict[str, tuple[str, ...]] = {  # keys: the env's RELATIONS
@@ -106,3 +110,16 @@ def parse_command(text: str) -> ParsedCommand:
             raise _fail(text, "a place command has exactly one relation")
         return ParsedCommand(text, target, goal, _RELATION_OF[relation.group()])
     raise _fail(text, "it starts with none of the supported verbs")
+
+
+def check_vocabulary(parsed: ParsedCommand, vocabulary) -> ParsedCommand:
+    """``parsed`` if every word of its object phrases is in ``vocabulary`` (an iterable of lower-case
+    words, e.g. the colours, materials and categories the shipped CLIP was trained on); else
+    UnknownPhraseError naming the unknown words and listing the known ones."""
+    known = frozenset(vocabulary)
+    unknown = [w for phrase in parsed.phrases for w in phrase.split() if w not in known]
+    if unknown:
+        raise UnknownPhraseError(
+            f"command {parsed.text!r} names {', '.join(repr(w) for w in dict.fromkeys(unknown))}, which the "
+            f"grounding model does not know; object phrases are made of: {', '.join(sorted(known))}")
+    return parsed

@@ -41,5 +41,7 @@ def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig,
     folder = Path(folder) if folder is not None else SHIPPED_WEIGHTS
     meta = load_meta(folder)
     config = _config_from_meta(meta, folder)
-    params, meta = restore(folder, init_params(jax.random.PRNGKey(0), config))
-    return params, config, meta
+    # The template's shapes come from tracing the initialiser (eval_shape), not running it: no compile.
+    template = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), config))
+    params, meta = restore(folder, template)
+    return jax.tree.map(jax.numpy.asarray, params), config, meta

@@ -197,6 +197,17 @@ def pair_logits(params, config: OricornConfig, obstacles: Obstacles, links: Obje
     return col, jnp.where(jnp.any(obstacles.face_mask, axis=-1)[None], pln, -jnp.inf)
 
 
+def points_in_solids(points: jax.Array, obstacles: Obstacles, margin: float = 0.0) -> jax.Array:
+    """Whether any of the points (..., P, 3) lies inside a static solid dilated by ``margin`` (m): (...,) bool.
+
+    A point is inside a solid when it is below all of its (masked-in) supporting planes, exactly.
+    """
+    offset = jnp.sum(obstacles.face_point * obstacles.face_normal, -1)                       # (S, F)
+    side = jnp.einsum("...pd,sfd->...psf", points, obstacles.face_normal) - offset
+    inside = jnp.all((side < margin) | ~obstacles.face_mask, axis=-1) & jnp.any(obstacles.face_mask, -1)
+    return jnp.any(inside, axis=(-2, -1))
+
+
 def worst_logit(col: jax.Array, pln: jax.Array) -> jax.Array:
     """Largest logit (N,) of pair_logits' objects (N, H, K) and solids (N, P)."""
     n = col.shape[0]
@@ -251,14 +262,17 @@ class CollisionChecker:
     """``checker(qs (Q, 7)) -> (Q,) bool`` (True = in collision for some hypothesis), jitted.
 
     Configurations go through a few compiled batch sizes (``chunks``, ascending); a collision is a
-    largest logit above ``threshold`` (below 0: more cautious).
+    largest logit above ``threshold`` (below 0: more cautious). ``link_mask`` (default: every link but
+    link0, and any attached ones) says which links are checked.
     """
 
     def __init__(self, params, config: OricornConfig, latent: LatentRobot, obstacles: Obstacles,
-                 threshold: float = 0.0, chunks: tuple[int, ...] = (16, 64), link_mask: tuple[bool, ...] = MOVING_LINKS,
+                 threshold: float = 0.0, chunks: tuple[int, ...] = (16, 64), link_mask: tuple[bool, ...] | None = None,
                  pair_fraction: float = 0.0625):
-        if len(link_mask) != len(LINK_NAMES):
-            raise PlanningInputError(f"link_mask needs {len(LINK_NAMES)} entries, got {len(link_mask)}")
+        links = len(latent.body)
+        link_mask = MOVING_LINKS + (True,) * (links - len(LINK_NAMES)) if link_mask is None else link_mask
+        if len(link_mask) != links:
+            raise PlanningInputError(f"link_mask needs {links} entries (one per link), got {len(link_mask)}")
         self.params, self.config, self.latent, self.obstacles = params, config, latent, obstacles
         self.threshold, self.chunks = float(threshold), tuple(sorted(int(c) for c in chunks))
         self.link_mask, self.pair_fraction = tuple(bool(m) for m in link_mask), float(pair_fraction)

@@ -25,22 +25,20 @@ import numpy as np
 
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.state import ObjectState
-from defcorn_agent.planning.collision import CollisionChecker, make_obstacles
+from defcorn_agent.planning.collision import CollisionChecker
 from defcorn_agent.planning.errors import PlanningError
 from defcorn_agent.planning.grasp import GraspConfig, plan_grasp
 from defcorn_agent.planning.ik import PandaIK
 from defcorn_agent.planning.latent_robot import build_latent_robot
 from defcorn_agent.planning.motion import MotionConfig, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
-from defcorn_agent.planning.scene import oracle_states, split_boxes, state_radius, true_objects
+from defcorn_agent.planning.scene import oracle_states, scene_obstacles, state_radius, true_objects
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
-from defcorn_env.tasks.motion import MAX_BOXES, OBS_BOXES, OBS_GOAL_QPOS
+from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS
 
 PAPER = {"motion": {"success": 0.900, "total_s": 2.6, "orion_success": 0.735, "orion_total_s": 154.0},
          "grasp": {"success": 0.892, "total_s": 0.604}}
 TARGETS = {"motion": {"success": 0.95, "total_s_gpu": 0.5}, "grasp": {"success": 0.90, "total_s_gpu": 0.2}}
-MAX_SLOTS = 16  # object slots of the obstacle sets: the estimator's N, and >= any scene's objects
-MAX_SOLIDS = MAX_BOXES + 1  # the boxes and the floor
 
 
 @dataclass(frozen=True)
@@ -81,19 +79,15 @@ def estimator_fn(weights: str | Path, hypotheses: int = 2, samples: int = 32, se
         result = jax.block_until_ready(estimate(params, obs["images"], obs["intrinsics"], obs["extrinsics"],
                                                 config=config, key=jax.random.PRNGKey(seed + calls[0]),
                                                 num_samples=samples))
-        keep, conf = np.asarray(result.keep), np.asarray(result.confidence)
-        rank = np.argsort(-(conf * keep).sum(1) / np.maximum(keep.sum(1), 1))[:hypotheses]
-        states = jax.tree.map(lambda x: x[rank], result.states)
-        return SceneStates(states, state_radius(states), keep[rank], time.perf_counter() - start)
+        best = result.ranked(hypotheses)
+        return SceneStates(best.states, state_radius(best.states), np.asarray(best.keep), time.perf_counter() - start)
 
     states_fn.image_size = config.image_size
     return states_fn
 
 
 def _obstacles(scene: SceneStates, boxes: np.ndarray):
-    centres, halves = split_boxes(boxes)
-    return make_obstacles(scene.states, scene.radius, scene.mask, centres, halves, max_objects=MAX_SLOTS,
-                          max_solids=MAX_SOLIDS)
+    return scene_obstacles(scene.states, scene.radius, scene.mask, boxes)
 
 
 def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
@@ -131,15 +125,22 @@ MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception
 
 def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
                     motion: MotionConfig = MotionConfig(), threshold: float = -1.0, orion_scenes: int = 5,
-                    image_size: tuple[int, int] = (64, 112), progress: bool = True) -> dict:
-    """MotionPlan-v0 over ``scenes`` seeds: oracle, estimated (with ``estimate``) and DEF-oriON rows."""
+                    image_size: tuple[int, int] = (64, 112), progress: bool = True, minutes: float | None = None
+                    ) -> dict:
+    """MotionPlan-v0 over ``scenes`` seeds: oracle, estimated (with ``estimate``) and DEF-oriON rows.
+
+    ``minutes``: stop after the scene in which this much wall time runs out (the rows so far count).
+    """
     from tqdm import tqdm
 
     env = gym.make("defcorn/MotionPlan-v0", height=image_size[0], width=image_size[1]).unwrapped
     latent = build_latent_robot(params, config)
     oracle = oracle_fn(params, config)
     rows: dict[str, list[dict]] = {"oracle": [], "estimated": [], "orion": []}
+    deadline = _deadline(minutes)
     for i in tqdm(range(scenes), desc="motion", disable=not progress):
+        if i and time.perf_counter() > deadline:
+            break
         obs, info = env.reset(seed=seed + i)
         robot_here = latent.at(env.scene.robot_base)
         truth = oracle(obs, info)
@@ -172,8 +173,9 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
     try:
         radius = float(scene.radius[np.arange(len(k)), k].max())
         checker = CollisionChecker(params, config, latent, obstacles, threshold)
-        approach = checker if grasp.target_check == "col" else CollisionChecker(
-            params, config, latent, obstacles.without(k), threshold)
+        # The grasp planner checks the gripper against every object itself; the arm's approach is checked
+        # without the target, which the open gripper comes within millimetres of.
+        approach = CollisionChecker(params, config, latent, obstacles.without(k), threshold)
         chosen = plan_grasp(params, config, latent, obstacles, k, radius, ik, q0, grasp, approach)
         row["grasp_s"] = time.perf_counter() - start
         start = time.perf_counter()
@@ -184,7 +186,8 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
     path = np.concatenate([reach.action(), chosen.configurations["grasp"][None]])
     if len(path) > env.config.max_waypoints:
         return {**row, "success": False, "failure": "path too long"}
-    _, _, _, _, info = env.step({"path": path, "gripper": 1})
+    env.step({"path": path, "gripper": 0})  # the fingers close on an arm at rest, in an action of their own
+    _, _, _, _, info = env.step({"path": path[-1:], "gripper": 1})
     closed_on_target = bool(info["held"])
     _, reward, _, _, info = env.step({"path": chosen.configurations["lift"][None], "gripper": 1})
     failure = None if reward else ("missed" if not closed_on_target else "dropped" if not info["held"] else "low")
@@ -198,8 +201,10 @@ GRASP_KEYS = ("score", "held_after_close", "perception_s", "grasp_s", "motion_s"
 
 def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
                    grasp: GraspConfig = GraspConfig(), motion: MotionConfig = MotionConfig(), threshold: float = -1.0,
-                   image_size: tuple[int, int] = (64, 112), progress: bool = True) -> dict:
-    """Grasp-v0 over ``scenes`` seeds with oracle (and, with ``estimate``, estimated) states."""
+                   image_size: tuple[int, int] = (64, 112), progress: bool = True, minutes: float | None = None
+                   ) -> dict:
+    """Grasp-v0 over ``scenes`` seeds with oracle (and, with ``estimate``, estimated) states; ``minutes``
+    as in :func:`evaluate_motion`."""
     from tqdm import tqdm
 
     grasp = replace(grasp, lift=max(grasp.lift, 0.55))  # the env wants the target 50 cm up
@@ -207,7 +212,10 @@ def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int =
     latent = build_latent_robot(params, config)
     oracle = oracle_fn(params, config)
     rows: dict[str, list[dict]] = {"oracle": [], "estimated": []}
+    deadline = _deadline(minutes)
     for i in tqdm(range(scenes), desc="grasp", disable=not progress):
+        if i and time.perf_counter() > deadline:
+            break
         for name, fn in [("oracle", oracle)] + ([("estimated", estimate)] if estimate is not None else []):
             obs, info = env.reset(seed=seed + i)
             rows[name].append(_grasp_row(env, params, config, latent.at(env.scene.robot_base), fn(obs, info), grasp,
@@ -215,6 +223,10 @@ def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int =
     env.close()
     return {"task": "grasp", "seed": seed, **{k: _summary(v, GRASP_KEYS) for k, v in rows.items() if v},
             "device": _device(), "grasp_config": grasp.__dict__, "paper": PAPER["grasp"], "targets": TARGETS["grasp"]}
+
+
+def _deadline(minutes: float | None) -> float:
+    return time.perf_counter() + (np.inf if minutes is None else 60.0 * minutes)
 
 
 def _device() -> str:
@@ -230,6 +242,7 @@ def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
     parser.add_argument("--weights", type=Path, default=None, help="oriCORN weights (default: the shipped ones)")
     parser.add_argument("--estimator", type=Path, default=None, help="estimator weights: also plan on DEF's estimates")
     parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this runs out")
     parser.add_argument("--seed", type=int, default=0, help="first scene seed")
     parser.add_argument("--hypotheses", type=int, default=2, help="H: top sample sets the plan must be free in")
     parser.add_argument("--samples", type=int, default=32, help="B: diffusion sample sets")
@@ -243,8 +256,10 @@ def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
         parser.add_argument("--orion-scenes", type=int, default=5, help="scenes also planned with DEF-oriON (slow)")
     else:
         parser.add_argument("--grasp-samples", type=int, default=GraspConfig.num_samples)
-        parser.add_argument("--target-check", choices=("col", "occ"), default=GraspConfig.target_check,
-                            help="keep the open gripper off the target by f_col (paper) or by f_occ probes")
+        parser.add_argument("--gripper-check", choices=("col", "occ"), default=GraspConfig.gripper_check,
+                            help="the open gripper against the objects: f_col (paper) or f_occ at its surface points")
+        parser.add_argument("--contact-model", choices=("occ", "ray", "both"), default=GraspConfig.contact_model,
+                            help="antipodal contacts from f_occ (paper), f_ray, or the better of the two")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
@@ -258,8 +273,9 @@ def run(args: argparse.Namespace) -> dict:
     size = tuple(estimate.image_size) if estimate is not None else tuple(args.size)
     motion = replace(MotionConfig(), resolution=args.resolution, max_seconds=args.max_seconds, seed=args.seed)
     common = dict(scenes=args.scenes, seed=args.seed, estimate=estimate, motion=motion, threshold=args.threshold,
-                  image_size=size, progress=not args.no_progress)
+                  image_size=size, progress=not args.no_progress, minutes=args.minutes)
     if args.planning_task == "motion":
         return evaluate_motion(params, config, orion_scenes=args.orion_scenes, **common)
-    grasp = replace(GraspConfig(), num_samples=args.grasp_samples, target_check=args.target_check, seed=args.seed)
+    grasp = replace(GraspConfig(), num_samples=args.grasp_samples, gripper_check=args.gripper_check,
+                    contact_model=args.contact_model, seed=args.seed)
     return evaluate_grasp(params, config, grasp=grasp, **common)

@@ -91,10 +91,11 @@ class PandaIK:
                 break
         return self.configuration.q[:7].copy(), pos_err, rot_err
 
-    def solve(self, target, q_init, stage: str = "target") -> np.ndarray:
+    def solve(self, target, q_init, stage: str = "target", restarts: int | None = None) -> np.ndarray:
         """Arm joints (7,) within the joint limits putting the frame at ``target`` (4, 4).
 
-        Raises IKError (naming ``stage``) when neither the seed ``q_init`` (7,) nor the restarts reach it.
+        Raises IKError (naming ``stage``) when neither the seed ``q_init`` (7,) nor the ``restarts`` (default
+        the config's) perturbed seeds reach it.
         """
         target = np.asarray(target, np.float64)
         if target.shape != (4, 4) or not np.all(np.isfinite(target)):
@@ -103,7 +104,8 @@ class PandaIK:
         lo, hi = self.joint_ranges[:, 0], self.joint_ranges[:, 1]
         seed = np.clip(np.asarray(q_init, np.float64), lo, hi)
         best = (np.inf, np.inf)
-        for attempt in range(cfg.restarts + 1):
+        restarts = cfg.restarts if restarts is None else restarts
+        for attempt in range(restarts + 1):
             start = seed if attempt == 0 else np.clip(seed + self._rng.normal(0, cfg.restart_noise, 7), lo, hi)
             q, pos_err, rot_err = self._attempt(target, start)
             if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
@@ -112,7 +114,7 @@ class PandaIK:
                 return np.clip(q, lo, hi)
             best = min(best, (pos_err, rot_err))
         raise IKError(f"{stage}: unreachable, best residual {best[0] * 1000:.1f} mm / {np.degrees(best[1]):.1f} deg "
-                      f"after {cfg.restarts + 1} tries")
+                      f"after {restarts + 1} tries")
 
 
 def _shift(target: np.ndarray, offset) -> np.ndarray:
@@ -121,23 +123,26 @@ def _shift(target: np.ndarray, offset) -> np.ndarray:
     return out
 
 
-def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10) -> dict:
+def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10,
+                         restarts: int | None = None) -> dict:
     """Pre-grasp (backed off ``approach`` m along the gripper's -z), grasp, lift (``lift`` m up in the world).
 
     Returns {"pregrasp", "grasp", "lift"} -> (7,); raises IKError naming the first unreachable stage.
+    ``restarts``: of each stage's solve (default the IK config's).
     """
     grasp_pose = np.asarray(grasp_pose, np.float64)
     pre = _shift(grasp_pose, -approach * grasp_pose[:3, 2])
-    q_pre = ik.solve(pre, q_start, "pregrasp")
-    q_grasp = ik.solve(grasp_pose, q_pre, "grasp")
-    return {"pregrasp": q_pre, "grasp": q_grasp, "lift": ik.solve(_shift(grasp_pose, (0, 0, lift)), q_grasp, "lift")}
+    q_pre = ik.solve(pre, q_start, "pregrasp", restarts)
+    q_grasp = ik.solve(grasp_pose, q_pre, "grasp", restarts)
+    return {"pregrasp": q_pre, "grasp": q_grasp,
+            "lift": ik.solve(_shift(grasp_pose, (0, 0, lift)), q_grasp, "lift", restarts)}
 
 
-def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10) -> dict:
+def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10, restarts: int | None = None) -> dict:
     """Pre-place (``approach`` m above), place, retreat (backed off along the gripper's -z) -> (7,) each."""
     place_pose = np.asarray(place_pose, np.float64)
-    q_pre = ik.solve(_shift(place_pose, (0, 0, approach)), q_start, "preplace")
-    q_place = ik.solve(place_pose, q_pre, "place")
+    q_pre = ik.solve(_shift(place_pose, (0, 0, approach)), q_start, "preplace", restarts)
+    q_place = ik.solve(place_pose, q_pre, "place", restarts)
     retreat = _shift(place_pose, -approach * place_pose[:3, 2])
-    return {"preplace": q_pre, "place": q_place, "retreat": ik.solve(retreat, q_place, "retreat")}
+    return {"preplace": q_pre, "place": q_place, "retreat": ik.solve(retreat, q_place, "retreat", restarts)}
 

@@ -74,6 +74,29 @@ class LatentRobot:
         return self.replace(base_pos=jnp.asarray(base_pos, jnp.float32), base_rot=rot)
 
 
+def with_attached(latent: LatentRobot, state: ObjectState | None = None, radius: float = 0.0) -> LatentRobot:
+    """The robot with one more link moving with the hand: a held object's ``state`` in the hand frame (no
+    leading axes; see :func:`in_hand_frame`) bounded by a sphere of ``radius`` about its c. ``state`` None
+    attaches a copy of the gripper instead, which changes no answer: robots with and without a held
+    object then have the same L + 1 links and share one compiled checker."""
+    if state is None:
+        extra = jax.tree.map(lambda x: x[-1], latent.links)
+        segment, capsule, sphere = latent.segments[-1], latent.capsule_radius[-1], latent.radius[-1]
+    else:
+        extra, segment = state, jnp.stack([state.c, state.c])
+        capsule = sphere = jnp.asarray(radius, jnp.float32)
+    grow = lambda a, b: jnp.concatenate([a, jnp.asarray(b, a.dtype)[None]])  # noqa: E731
+    return latent.replace(links=jax.tree.map(grow, latent.links, extra), radius=grow(latent.radius, sphere),
+                          segments=grow(latent.segments, segment), capsule_radius=grow(latent.capsule_radius, capsule),
+                          body=latent.body + (latent.body[-1],))
+
+
+def in_hand_frame(state: ObjectState, hand_pose: np.ndarray) -> ObjectState:
+    """A world state (no leading axes) expressed in the frame of the hand at world pose ``hand_pose`` (4, 4)."""
+    rot, pos = np.asarray(hand_pose, np.float64)[:3, :3], np.asarray(hand_pose, np.float64)[:3, 3]
+    return state.transform(jnp.asarray(rot.T, jnp.float32), jnp.asarray(-rot.T @ pos, jnp.float32))
+
+
 def _quat_matrix(quat: np.ndarray) -> np.ndarray:
     out = np.zeros(9)
     mujoco.mju_quat2Mat(out, np.asarray(quat, np.float64))
@@ -160,7 +183,7 @@ def link_states_batch(latent: LatentRobot, qs: jax.Array) -> ObjectState:
     return jax.vmap(link_states, in_axes=(None, 0))(latent, qs)
 
 
-def _surface_points(mesh, n: int, rng: np.random.Generator) -> np.ndarray:
+def surface_samples(mesh, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) area-weighted surface samples, as the pre-training pairs draw them."""
     area = mesh.area_faces
     face = rng.choice(len(area), size=n, p=area / area.sum())
@@ -189,7 +212,7 @@ def link_geometry(num_points: int = NUM_SURFACE_POINTS, seed: int = 0):
     for name in LINK_NAMES:
         mesh = meshes[name]
         c = np.asarray(mesh.center_mass, np.float32)
-        points.append(_surface_points(mesh, num_points, rng))
+        points.append(surface_samples(mesh, num_points, rng))
         centroids.append(c)
         reps.append(representative_points(convex_parts(mesh)))
         radii.append(np.linalg.norm(mesh.vertices - c, axis=1).max())
@@ -200,11 +223,24 @@ def link_geometry(num_points: int = NUM_SURFACE_POINTS, seed: int = 0):
             np.asarray(segments, np.float32), np.asarray(capsule_radii, np.float32))
 
 
+ENCODE_BATCH = 16  # f_enc runs on batches padded to a multiple of this: links and scenes share one compile
+
+
+def encode_padded(params, config: OricornConfig, points, centroids, rep_points) -> ObjectState:
+    """``encode_batch`` of K clouds (K, N, 3), centroids (K, 3), rep points (K, M, 3), run on K padded up to a
+    multiple of ENCODE_BATCH (repeating the last cloud) so that any K <= ENCODE_BATCH compiles once."""
+    k = len(points)
+    size = max(ENCODE_BATCH, -(-k // ENCODE_BATCH) * ENCODE_BATCH)
+    pad = lambda x: jnp.concatenate([jnp.asarray(x), jnp.repeat(jnp.asarray(x)[-1:], size - k, 0)])  # noqa: E731
+    states = encode_batch(params, pad(points), pad(centroids), pad(rep_points), config)
+    return jax.tree.map(lambda x: x[:k], states)
+
+
 def build_latent_robot(params, config: OricornConfig, base_pos=(0.0, 0.0, 0.0), num_points: int = NUM_SURFACE_POINTS,
                        seed: int = 0) -> LatentRobot:
     """Encode the Panda's links once with f_enc (``params`` of ``config``); base at base_pos (3,)."""
     points, centroids, reps, radii, segments, capsule_radii = link_geometry(num_points, seed)
-    links = encode_batch(params, jnp.asarray(points), jnp.asarray(centroids), jnp.asarray(reps), config)
+    links = encode_padded(params, config, points, centroids, reps)
     names = chain_body_names()
     body = tuple(names.index(f"panda0_link{i}") for i in range(8)) + (names.index(robot.HAND_BODY),)
     return LatentRobot(links=links, radius=jnp.asarray(radii), segments=jnp.asarray(segments),

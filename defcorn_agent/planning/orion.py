@@ -21,10 +21,10 @@ from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import occupancy
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.collision import (
-    MOVING_LINKS, Obstacles, in_chunks, segment_distance, sparse_pairs, validated_configurations,
+    MOVING_LINKS, Obstacles, in_chunks, points_in_solids, segment_distance, sparse_pairs, validated_configurations,
 )
 from defcorn_agent.planning.errors import PlanningInputError
-from defcorn_agent.planning.latent_robot import LINK_NAMES, LatentRobot, link_poses
+from defcorn_agent.planning.latent_robot import LatentRobot, link_poses
 
 
 @functools.partial(jax.jit, static_argnames=("config", "num_points"))
@@ -59,10 +59,7 @@ def _orion_logits(params, config, latent: LatentRobot, obstacles: Obstacles, lin
         return jnp.maximum(jax.vmap(occ)(take(objects, j), clouds[i]), jax.vmap(occ)(take(links, i), object_clouds[j]))
 
     col = sparse_pairs(pair, close, budget)                                       # (N, HK)
-    side = jnp.einsum("npd,sfd->npsf", clouds, obstacles.face_normal) - jnp.sum(
-        obstacles.face_point * obstacles.face_normal, -1)[None, None]
-    inside = jnp.all((side < 0) | ~obstacles.face_mask[None, None], axis=-1) & jnp.any(obstacles.face_mask, -1)
-    solid = jnp.where(jnp.any(inside, axis=(1, 2)), jnp.inf, -jnp.inf)
+    solid = jnp.where(points_in_solids(clouds, obstacles), jnp.inf, -jnp.inf)
     worst = jnp.maximum(jnp.max(col, axis=-1, initial=-jnp.inf), solid)
     return jnp.max(worst.reshape(q, len(keep)), axis=-1)
 
@@ -82,8 +79,8 @@ class OrionChecker:
                  pair_fraction: float = 0.0625):
         import time
 
-        if len(link_mask) != len(LINK_NAMES):
-            raise PlanningInputError(f"link_mask needs {len(LINK_NAMES)} entries, got {len(link_mask)}")
+        if len(link_mask) != len(latent.body):
+            raise PlanningInputError(f"link_mask needs {len(latent.body)} entries (one per link), got {len(link_mask)}")
         start = time.perf_counter()
         key_links, key_objects = jax.random.split(jax.random.PRNGKey(seed))
         self.link_clouds = surface_clouds(params, config, latent.links, 1.1 * latent.radius, key_links, num_points)

@@ -59,13 +59,15 @@ class PlacementCandidate:
 @functools.partial(jax.jit, static_argnames=("config", "steps"))
 def axis_extents(params, config: OricornConfig, states: ObjectState, radius, steps: int) -> jax.Array:
     """Extent of each state (leading (N,)) along the 6 world half-axes from its centroid (N, 6), by
-    sweeping f_plane's half-space {(x - c) . d > h} over h in [0, radius]."""
-    hs = jnp.linspace(0.0, 1.0, steps) * radius
-    def one(s):
+    sweeping f_plane's half-space {(x - c) . d > h} over h in [0, radius]; radius () or (N,)."""
+    radius = jnp.broadcast_to(jnp.asarray(radius, jnp.float32), states.c.shape[:1])
+
+    def one(s, r):
+        hs = jnp.linspace(0.0, 1.0, steps) * r
         reach = jax.vmap(lambda d: jax.vmap(lambda h: plane(params, s, s.c + h * d, -d, config))(hs))(jnp.asarray(AXES))
         first_free = jnp.argmax(reach <= 0, axis=-1)                       # (6,), 0 if never reaching
-        return jnp.where(jnp.all(reach > 0, axis=-1), radius, hs[first_free])
-    return jax.vmap(one)(states)
+        return jnp.where(jnp.all(reach > 0, axis=-1), r, hs[first_free])
+    return jax.vmap(one)(states, radius)
 
 
 def _placement(centroid: np.ndarray, ext: np.ndarray) -> Placement:
@@ -134,10 +136,12 @@ def plan_placements(params, config: OricornConfig, held: ObjectState, held_radiu
     turned = jax.vmap(lambda r: held.transform(jnp.asarray(r, jnp.float32),
                                                jnp.asarray(c_held - r @ c_held, jnp.float32)))(rotations)
     h = held.c.shape[0]
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), turned)
-    held_ext = np.asarray(axis_extents(params, config, flat, held_radius, place.extent_steps))
-    held_ext = held_ext.reshape(len(yaws), h, 6).max(1)
-    goal_ext = np.asarray(axis_extents(params, config, goal, goal_radius, place.extent_steps)).max(0)
+    # One call for the turned held object (Y H) and the goal (H): one compiled sweep.
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a.reshape((-1,) + a.shape[2:]), b]), turned, goal)
+    radii = np.concatenate([np.full(len(yaws) * h, held_radius), np.full(h, goal_radius)])
+    ext = np.asarray(axis_extents(params, config, both, radii, place.extent_steps))
+    held_ext = ext[:-h].reshape(len(yaws), h, 6).max(1)
+    goal_ext = ext[-h:].max(0)
     c_goal = np.asarray(goal.c).mean(0)
     goal_ext[5] = c_goal[2] - support_height  # the goal stands on the support: its bottom is known
     goal_box = _placement(c_goal, goal_ext)
@@ -151,9 +155,10 @@ def plan_placements(params, config: OricornConfig, held: ObjectState, held_radiu
     motions = np.tile(np.eye(4), (len(keep), 1, 1))
     motions[:, :3, :3] = rotations[k[keep]]
     motions[:, :3, 3] = centroids[keep] - np.einsum("nij,j->ni", rotations[k[keep]], c_held)
-    motion = jnp.asarray(motions, jnp.float32)
-    moved = jax.vmap(lambda m: held.transform(m[:3, :3], m[:3, 3]))(motion)
-    worst = np.asarray(_placement_logits(params, config, moved, held_radius, obstacles))
+    # Padded to num_candidates (repeating the last) so that every scene shares one compiled check.
+    padded = np.concatenate([motions, np.repeat(motions[-1:], place.num_candidates - len(keep), 0)])
+    moved = jax.vmap(lambda m: held.transform(m[:3, :3], m[:3, 3]))(jnp.asarray(padded, jnp.float32))
+    worst = np.asarray(_placement_logits(params, config, moved, held_radius, obstacles))[:len(keep)]
     free = worst <= place.collision_threshold
     if not free.any():
         raise NoPlacementError(f"all {len(keep)} placements satisfying {relation!r} collide")

@@ -11,13 +11,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from defcorn_agent.oricorn.config import OricornConfig
-from defcorn_agent.oricorn.model import encode_batch
 from defcorn_agent.oricorn.state import ObjectState
+from defcorn_agent.planning.collision import Obstacles, make_obstacles
 from defcorn_agent.planning.errors import PlanningInputError
+from defcorn_agent.planning.latent_robot import encode_padded
 from defcorn_env.conventions import quat_to_matrix
 from defcorn_env.objects import ObjectSpec, build_object
+from defcorn_env.tasks.motion import MAX_BOXES
 
 NUM_SURFACE_POINTS = 512
+MAX_SLOTS = 16  # object slots of the obstacle sets: the estimator's N, and >= any scene's objects
+MAX_SOLIDS = MAX_BOXES + 1  # the boxes and the floor
 
 
 @dataclass(frozen=True)
@@ -59,8 +63,7 @@ def true_objects(object_specs: list[dict], object_poses: np.ndarray, num_points:
 
 def oracle_states(params, config: OricornConfig, objects: TrueObjects) -> ObjectState:
     """f_enc of the true clouds: ObjectState with leading (K,)."""
-    return encode_batch(params, jnp.asarray(objects.points), jnp.asarray(objects.centroids),
-                        jnp.asarray(objects.rep_points), config)
+    return encode_padded(params, config, objects.points, objects.centroids, objects.rep_points)
 
 
 def split_boxes(boxes) -> tuple[np.ndarray, np.ndarray]:
@@ -73,3 +76,21 @@ def split_boxes(boxes) -> tuple[np.ndarray, np.ndarray]:
 def state_radius(states: ObjectState, pad: float = 0.05) -> np.ndarray:
     """A bounding radius for states without a mesh (estimated ones): farthest rep point from c plus ``pad``."""
     return np.asarray(jnp.max(jnp.linalg.norm(states.p - states.c[..., None, :], axis=-1), axis=-1) + pad)
+
+
+def scene_obstacles(states: ObjectState, radius, mask, boxes) -> Obstacles:
+    """Obstacles of H hypotheses (states, radius, mask with leading (H, K)) and an observation's ``boxes``
+    (rows of centre and half-sizes, zero rows unused), padded to MAX_SLOTS objects and MAX_SOLIDS solids
+    so that every scene shares the compiled checkers."""
+    centres, halves = split_boxes(boxes)
+    return make_obstacles(states, radius, mask, centres, halves, max_objects=MAX_SLOTS, max_solids=MAX_SOLIDS)
+
+
+def support_height(boxes, point) -> float:
+    """z of the surface under ``point`` (3,): the highest top, at most 2 cm above the point, of a box whose
+    footprint holds the point's xy; 0 (the floor) if none."""
+    centres, halves = split_boxes(boxes)
+    point = np.asarray(point, np.float64)
+    tops = centres[:, 2] + halves[:, 2]
+    under = np.all(np.abs(point[:2] - centres[:, :2]) <= halves[:, :2], axis=1) & (tops <= point[2] + 0.02)
+    return float(tops[under].max()) if under.any() else 0.0

@@ -4,7 +4,7 @@ The pick-and-place env with a fixed setting: table scenes of 5 objects (novel sh
 command naming the target, and success = the target held by both fingers with its bottom 50 cm
 above where it started. As in the paper, the observation also gives the target's position (its
 true centroid at the start), by which the planner picks its estimated state (the nearest c), and
-like the motion task the static boxes of the furniture (the table: known, not estimated).
+like every pick-and-place observation the static boxes of the furniture (the table: known, not estimated).
 Actions are the pick-and-place ones: a joint path and a gripper command (e.g. reach + close, lift).
 """
 from __future__ import annotations
@@ -14,7 +14,6 @@ from dataclasses import replace
 import numpy as np
 from gymnasium import spaces
 
-from defcorn_env.tasks.motion import MAX_BOXES, OBS_BOXES, box_array
 from defcorn_env.tasks.pick_place import PickPlaceConfig, PickPlaceEnv, object_placements
 
 OBS_TARGET_POSITION = "target_position"
@@ -33,7 +32,6 @@ class GraspEnv(PickPlaceEnv):
         self.observation_space = spaces.Dict({
             **self.observation_space.spaces,
             OBS_TARGET_POSITION: spaces.Box(-np.inf, np.inf, (3,), np.float32),
-            OBS_BOXES: spaces.Box(-np.inf, np.inf, (MAX_BOXES, 6), np.float32),
         })
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -46,4 +44,4 @@ class GraspEnv(PickPlaceEnv):
         return self._with_target(obs), reward, terminated, truncated, info
 
     def _with_target(self, obs: dict) -> dict:
-        return {**obs, OBS_TARGET_POSITION: self._target_start.astype(np.float32), OBS_BOXES: box_array(self.scene)}
+        return {**obs, OBS_TARGET_POSITION: self._target_start.astype(np.float32)}

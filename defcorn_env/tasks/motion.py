@@ -26,7 +26,7 @@ from defcorn_env.tasks.reach import Reacher, forward_rotation, robot_contacts
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
 OBS_GOAL_QPOS = "goal_qpos"
-OBS_BOXES = "boxes"
+OBS_BOXES = C.OBS_BOXES
 MAX_BOXES = 8  # pedestal, up to 3 boards, roof, two walls, back
 MAX_PATH = 512
 

@@ -2,8 +2,10 @@
 
 One action is a joint-space path for the 7 arm joints followed by a gripper command; an episode
 is a few such actions (e.g. reach + close, then carry + open). The observation carries only what
-a robot would have: images, camera parameters, the command, joint positions. Ground truth is in
-``info`` for evaluation and data generation.
+a robot would have: images, camera parameters, the command, joint positions, and what a robot's
+setup is calibrated to know -- where its base stands and the static furniture's boxes (as in
+Grasp-v0 and MotionPlan-v0; the objects are not given). Ground truth is in ``info`` for evaluation
+and data generation. ``reset(options={"command": Command})`` replaces the sampled command.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, RenderedViews, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.commands import Command, sample_command
+from defcorn_env.tasks.motion import MAX_BOXES, box_array
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
@@ -87,6 +90,8 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
             C.OBS_EXTRINSICS: spaces.Box(-np.inf, np.inf, (views, 4, 4), np.float32),
             C.OBS_COMMAND: spaces.Text(MAX_COMMAND_LENGTH, min_length=1, charset=COMMAND_CHARSET),
             C.OBS_QPOS: spaces.Box(-np.inf, np.inf, (9,), np.float32),
+            C.OBS_BOXES: spaces.Box(-np.inf, np.inf, (MAX_BOXES, 6), np.float32),
+            C.OBS_ROBOT_BASE: spaces.Box(-np.inf, np.inf, (3,), np.float32),
         })
         self.action_space = spaces.Dict({
             "path": spaces.Box(
@@ -116,12 +121,15 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
             scene, _ = sample_scene(scene_seed, cfg.scene_kind, cfg.num_objects, cfg.num_views, cfg.split)
         self._load(scene)
         self._start = object_placements(self._built, self.data)
-        self.command = sample_command(
-            self._built.assets,
-            np.random.default_rng([scene.seed, 1]),
-            self._feasible,
-            template=options.get("template", cfg.template),
-        )
+        if "command" in options:
+            self.command = self._given_command(options["command"])
+        else:
+            self.command = sample_command(
+                self._built.assets,
+                np.random.default_rng([scene.seed, 1]),
+                self._feasible,
+                template=options.get("template", cfg.template),
+            )
         self._actions_taken = 0
         return self._observe(success=False)
 
@@ -185,6 +193,20 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
             self._start[target], self._start[goal], np.array(surface.min_xy), np.array(surface.max_xy), FORWARD
         )
 
+    def _given_command(self, command: Command | dict) -> Command:
+        """``options["command"]``: a Command (or its dict) naming objects of this scene by index."""
+        command = Command.from_dict(command) if isinstance(command, dict) else command
+        if not isinstance(command, Command):
+            raise InvalidSceneError("options['command'] must be a Command or its dict")
+        count = len(self._built.assets)
+        for index in (command.target_index, command.goal_index):
+            if index is not None and not 0 <= index < count:
+                raise InvalidSceneError(f"command names object {index}, the scene has {count}")
+        if len(command.text) > MAX_COMMAND_LENGTH or set(command.text) - set(COMMAND_CHARSET):
+            raise InvalidSceneError(f"command text must be at most {MAX_COMMAND_LENGTH} characters of "
+                                    f"{COMMAND_CHARSET!r}, got {command.text!r}")
+        return command
+
     def _validate(self, action) -> tuple[np.ndarray, bool]:
         if not isinstance(action, dict) or set(action) != {"path", "gripper"}:
             raise InvalidActionError("action must be a dict with keys 'path' (K, 7) and 'gripper' (0 open, 1 close)")
@@ -245,6 +267,8 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
             C.OBS_EXTRINSICS: views.extrinsics,
             C.OBS_COMMAND: self.command.text,
             C.OBS_QPOS: self._qpos(),
+            C.OBS_BOXES: box_array(self.scene),
+            C.OBS_ROBOT_BASE: np.asarray(self.scene.robot_base, np.float32),
         }
 
     def _info(self, views: RenderedViews, success: bool) -> dict:

@@ -1,0 +1,93 @@
+"""DefCornAgent: acts on a real PickPlace-v0 observation alone, reports every stage, fails clearly on bad input.
+(Grounding of the eight command templates: test_agent_templates.py.)"""
+import dataclasses
+
+from defcorn_agent.agent import DefCornAgent, STAGES, hold_action  # first: loads open_clip (torch)
+
+import gymnasium as gym
+import jax
+import numpy as np
+import pytest
+
+from defcorn_agent.checkpoint import save
+from defcorn_agent.estimator import config as estimator_configs
+from defcorn_agent.estimator import model as estimator_model
+from defcorn_agent.grounding.commands import CommandError, UnknownPhraseError
+from defcorn_agent.perception import DefPerception, EstimatorWeightsError, oracle_hypotheses
+
+@pytest.fixture(scope="module")
+def estimator_weights(tmp_path_factory):
+    """A throwaway estimator: the small network on the shipped oriCORN's state size with all-zero weights (every
+    slot's confidence is then 0.5, not above epsilon: nothing is kept). Never shipped."""
+    from defcorn_agent.oricorn.weights import load_weights
+
+    config = estimator_configs.small_config(load_weights()[1], num_slots=16)  # N as the oracle pads to
+    shapes = jax.eval_shape(lambda: estimator_model.init_params(jax.random.PRNGKey(0), config))
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    return save(tmp_path_factory.mktemp("estimator") / "weights", params,
+                {"estimator": json_ready(dataclasses.asdict(config))}, step=0)
+
+
+def json_ready(d: dict) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+@pytest.fixture(scope="module")
+def agent(estimator_weights, small_agent_config):
+    return DefCornAgent(dataclasses.replace(small_agent_config, estimator_weights=estimator_weights))
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=84, scene_kind="table").unwrapped
+    yield e
+    e.close()
+
+
+def test_acts_on_the_observation_alone(agent, env):
+    obs, _ = env.reset(seed=6, options={"template": "fetch"})  # the info is withheld from the agent
+    agent.reset()
+    action = agent.act(obs)
+    assert env.action_space.contains({"path": np.pad(action["path"], ((0, 64 - len(action["path"])), (0, 0)),
+                                                     mode="edge"), "gripper": action["gripper"]})
+    env.step(action)  # the env accepts it
+    plan = agent.last_plan  # the zero estimator keeps no object: grounding fails, and the agent holds still
+    assert plan.hypotheses.source == "estimator" and plan.hypotheses.states.c.shape[:2] == (2, 16)
+    assert plan.times["estimation"] > 0 and plan.failure.startswith("grounding")
+    np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
+
+
+def test_plan_reports_every_stage_with_oracle_states(agent, env):
+    obs, info = env.reset(seed=6, options={"template": "fetch"})
+    hyp = oracle_hypotheses(agent.params, agent.oricorn_config, info["object_specs"], info["object_poses"])
+    plan = agent.plan(obs, hyp)
+    summary = plan.summary()
+    assert summary["perception"]["source"] == "oracle"
+    assert plan.grounding.target == info["command"]["target_index"]
+    assert set(plan.times) >= {"estimation", "grounding", "grasp"}
+    if plan.ok:
+        assert set(plan.times) >= {"motion"} and [a["gripper"] for a in plan.actions] == [0, 1, 1]
+        assert summary["grasp"]["score"] > 0 and summary["reach"]["waypoints"] >= 2
+    else:  # a failed stage is named, and act() then holds still
+        assert plan.failure.split(":")[0] in STAGES
+
+
+def test_unknown_phrases_and_forms_are_clear_errors(agent, env):
+    obs, _ = env.reset(seed=6)
+    with pytest.raises(UnknownPhraseError, match="elephant") as err:
+        agent.plan({**obs, "command": "Fetch the purple elephant."})
+    assert "mug" in str(err.value) and "--oracle" not in str(err.value)
+    with pytest.raises(CommandError, match="Supported forms"):
+        agent.act({**obs, "command": "Dance with the red mug."})
+
+
+def test_missing_estimator_weights_name_the_oracle_option(agent, tmp_path):
+    with pytest.raises(EstimatorWeightsError, match="--oracle"):
+        DefPerception(tmp_path / "none", agent.params, agent.oricorn_config)
+
+
+def test_hold_action_stays_put(env):
+    obs, _ = env.reset(seed=6)
+    action = hold_action(obs)
+    np.testing.assert_allclose(action["path"][0], obs["qpos"][:7])
+    assert action["gripper"] == 0 and action["path"].shape == (1, 7)
