@@ -22,6 +22,7 @@ from defcorn_env import robot
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
+from defcorn_env.tasks.actions import validate_arm_path
 from defcorn_env.tasks.reach import Reacher, forward_rotation, robot_contacts
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
@@ -212,20 +213,7 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
     def _validate(self, action) -> np.ndarray:
         if not isinstance(action, dict) or set(action) != {"path"}:
             raise InvalidActionError("action must be a dict with the key 'path' (K, 7)")
-        path = np.asarray(action["path"], dtype=np.float64)
-        if path.ndim == 1 and path.shape == (7,):
-            path = path[None]
-        if path.ndim != 2 or path.shape[1] != 7 or not 1 <= len(path) <= MAX_PATH:
-            raise InvalidActionError(f"path must have shape (K, 7) with 1 <= K <= {MAX_PATH}, got {path.shape}")
-        if not np.all(np.isfinite(path)):
-            raise InvalidActionError("path contains NaN or inf")
-        lo, hi = self._arm_range[:, 0], self._arm_range[:, 1]
-        bad = (path < lo - 1e-6) | (path > hi + 1e-6)
-        if bad.any():
-            k, j = np.argwhere(bad)[0]
-            raise InvalidActionError(
-                f"waypoint {k} joint {j + 1} = {path[k, j]:.4f} rad is outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]")
-        return path
+        return validate_arm_path(action["path"], self._arm_range, MAX_PATH)
 
     def _qpos(self) -> np.ndarray:
         qpos = self.data.qpos

@@ -22,6 +22,7 @@ from defcorn_env import robot
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, RenderedViews, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
+from defcorn_env.tasks.actions import validate_arm_path
 from defcorn_env.tasks.commands import Command, sample_command
 from defcorn_env.tasks.motion import MAX_BOXES, box_array
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
@@ -210,20 +211,7 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
     def _validate(self, action) -> tuple[np.ndarray, bool]:
         if not isinstance(action, dict) or set(action) != {"path", "gripper"}:
             raise InvalidActionError("action must be a dict with keys 'path' (K, 7) and 'gripper' (0 open, 1 close)")
-        path = np.asarray(action["path"], dtype=np.float64)
-        if path.ndim == 1 and path.shape == (7,):
-            path = path[None]
-        if path.ndim != 2 or path.shape[1] != 7 or not 1 <= len(path) <= self.config.max_waypoints:
-            raise InvalidActionError(f"path must have shape (K, 7) with 1 <= K <= {self.config.max_waypoints}, got {path.shape}")
-        if not np.all(np.isfinite(path)):
-            raise InvalidActionError("path contains NaN or inf")
-        lo, hi = self._arm_range[:, 0], self._arm_range[:, 1]
-        bad = (path < lo - 1e-6) | (path > hi + 1e-6)
-        if bad.any():
-            k, j = np.argwhere(bad)[0]
-            raise InvalidActionError(
-                f"waypoint {k} joint {j + 1} = {path[k, j]:.4f} rad is outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]"
-            )
+        path = validate_arm_path(action["path"], self._arm_range, self.config.max_waypoints)
         gripper = int(np.asarray(action["gripper"]).item())
         if gripper not in (0, 1):
             raise InvalidActionError(f"gripper must be 0 (open) or 1 (close), got {action['gripper']!r}")
