@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -87,3 +88,11 @@ def export_params(checkpoint: str | Path, out: str | Path, template_state: Any) 
     extra = {k: v for k, v in meta.items() if k not in ("config", "step", "sha256")}
     return save(out, state.params, meta["config"], meta["step"], **extra)
 
+
+def restore_params(folder: str | Path, make_template: Callable[[], Any]) -> tuple[Any, dict[str, Any]]:
+    """:func:`restore` into the shapes of ``make_template()`` (e.g. a model's initialiser), which is only
+    traced (``jax.eval_shape``), never compiled or run; returns (params as device arrays, meta)."""
+    import jax
+
+    params, meta = restore(folder, jax.eval_shape(make_template))
+    return jax.tree.map(jax.numpy.asarray, params), meta

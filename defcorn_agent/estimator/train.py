@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore, save
+from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore, restore_params, save
 from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
@@ -137,6 +137,6 @@ def export_estimator(checkpoint: str | Path, out: str | Path) -> Path:
 def load_estimator(folder: str | Path) -> tuple[dict, EstimatorConfig, dict]:
     """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted."""
     config = _config_from_meta(Path(folder))
-    params, meta = restore(folder, model.init_params(jax.random.PRNGKey(0), config))
+    params, meta = restore_params(folder, lambda: model.init_params(jax.random.PRNGKey(0), config))
     return params, config, meta
 

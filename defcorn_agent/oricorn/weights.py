@@ -10,7 +10,7 @@ from pathlib import Path
 
 import jax
 
-from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore
+from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore_params
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import init_params
 from defcorn_env.paths import ASSETS_DIR
@@ -41,7 +41,5 @@ def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig,
     folder = Path(folder) if folder is not None else SHIPPED_WEIGHTS
     meta = load_meta(folder)
     config = _config_from_meta(meta, folder)
-    # The template's shapes come from tracing the initialiser (eval_shape), not running it: no compile.
-    template = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), config))
-    params, meta = restore(folder, template)
-    return jax.tree.map(jax.numpy.asarray, params), config, meta
+    params, meta = restore_params(folder, lambda: init_params(jax.random.PRNGKey(0), config))
+    return params, config, meta
