@@ -28,6 +28,11 @@ detr3d: diffusion, but image features gathered at the slot's c only instead of a
 FEATURE_GROUPS = 8
 """GroupNorm groups of the U-Net: every width must be a multiple of it."""
 
+CONFIDENCE_TARGETS = ("matched", "quality")
+"""matched: the paper's BCE target, 1 for Hungarian-matched slots, 0 otherwise. quality: the soft
+target exp(−dist(slot, its nearest true object) / τ), matched or not (a duplicate of an object is
+confident too, so inference removes duplicates by ``diffusion.suppress_duplicates``)."""
+
 
 class EstimatorInputError(ValueError):
     """Images or cameras given to the estimator are malformed (shapes, dtypes, counts, NaN/inf)."""
@@ -62,7 +67,7 @@ class EstimatorConfig:
     cosine_offset: float = 0.008              # s of the cosine schedule (Nichol & Dhariwal)
     diffusion_steps: int = 5                  # T: DDIM steps at inference
     conf_threshold: float = 0.5               # epsilon
-    confidence_target: str = "quality"        # the confidence head's training target (losses.CONFIDENCE_TARGETS):
+    confidence_target: str = "quality"        # the confidence head's training target (CONFIDENCE_TARGETS):
     quality_tau: float = 1.0                  #   "quality" exp(-dist / tau) to the nearest object, or the paper's
     nms_radius: float = 0.03                  #   "matched"; kept slots whose c lies within nms_radius (m) of a more
                                               #   confident kept slot are dropped (0: off, the paper's behaviour)
@@ -80,8 +85,8 @@ class EstimatorConfig:
             raise ValueError(f"unet_widths {self.unet_widths} must be multiples of {FEATURE_GROUPS}")
         if self.qkv_size % self.num_heads:
             raise ValueError(f"qkv_size {self.qkv_size} must be a multiple of num_heads {self.num_heads}")
-        if self.confidence_target not in ("matched", "quality"):
-            raise ValueError(f"confidence_target must be 'matched' or 'quality', got {self.confidence_target!r}")
+        if self.confidence_target not in CONFIDENCE_TARGETS:
+            raise ValueError(f"confidence_target must be one of {CONFIDENCE_TARGETS}, got {self.confidence_target!r}")
         if not 1 <= self.diffusion_steps <= self.train_timesteps:
             raise ValueError("need 1 <= diffusion_steps <= train_timesteps")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))

@@ -25,6 +25,7 @@ import optax
 from flax.training import train_state
 from scipy.optimize import linear_sum_assignment
 
+from defcorn_agent.estimator.config import CONFIDENCE_TARGETS
 from defcorn_agent.oricorn.state import ObjectState
 
 #: (α_p, α_c, α_z) of the paper (Appendix: 90, 200, 1).
@@ -98,12 +99,6 @@ def hungarian(cost: jax.Array, target_mask: jax.Array) -> Assignment:
     shape = cost.shape[:-1]
     out = (jax.ShapeDtypeStruct(shape, jnp.int32), jax.ShapeDtypeStruct(shape, jnp.bool_))
     return Assignment(*jax.pure_callback(_assign_host, out, cost, target_mask, vmap_method="broadcast_all"))
-
-
-CONFIDENCE_TARGETS = ("matched", "quality")
-"""matched: the paper's BCE target, 1 for Hungarian-matched slots, 0 otherwise. quality: the soft
-target exp(−dist(slot, its nearest true object) / τ), matched or not (a duplicate of an object is
-confident too, so inference removes duplicates by ``diffusion.suppress_duplicates``)."""
 
 
 def confidence_targets(cost: jax.Array, target_mask: jax.Array, matched: jax.Array, kind: str = "matched",
