@@ -10,6 +10,8 @@
     defcorn-eval  estimation --weights runs/def/weights --data data/scenes_test [--samples 32]
     defcorn-eval  grounding [--clip assets/clip] [--weights assets/oricorn] [--scenes 20]
     defcorn-eval  motion | grasp [--scenes 200] [--estimator runs/def/weights]
+    defcorn-eval  pickplace --oracle [--episodes 20] [--templates fetch place_left] [--workers 2]
+    defcorn-eval  ... --table results/grasp.md      # also a Markdown table beside the paper's numbers (+ .csv)
 """
 from __future__ import annotations
 
@@ -61,15 +63,19 @@ def _train_parser(sub) -> None:
 
 
 def _estimator_train_parser(sub) -> None:
+    from defcorn_agent.estimator.config import CONFIDENCE_TARGETS
+
     p = sub.add_parser("estimator", help="train the DEF estimator on a defcorn-datagen scenes folder")
     _run_arguments(p, batch_size=16)
     _distributed_arguments(p)
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="targets' encoder (default: the shipped one)")
     p.add_argument("--variant", choices=("def", "detr3d", "nondm"), default="def")
-    p.add_argument("--confidence-target", choices=("quality", "matched"), default="quality",
+    p.add_argument("--confidence-target", choices=CONFIDENCE_TARGETS, default="quality",
                    help="confidence head target: distance to the nearest object, or the paper's Hungarian match")
     p.add_argument("--learning-rate", type=float, default=4e-4)
+    p.add_argument("--init-weights", type=Path, default=None,
+                   help="start from these estimator weights (e.g. assets/estimator) instead of random ones")
 
 
 def _train_estimator(args) -> dict:
@@ -87,7 +93,7 @@ def _train_estimator(args) -> dict:
     train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                                  learning_rate=args.learning_rate)
     return train_estimator(args.workdir, args.data, args.minutes, args.steps, config, train, args.oricorn_weights,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, init_weights=args.init_weights)
 
 
 def _clip_train_parser(sub) -> None:
@@ -152,7 +158,9 @@ def _train_oricorn(args) -> dict:
 
 def _estimation_eval_parser(sub) -> None:
     p = sub.add_parser("estimation", help="AP at 3D IoU 0.25/0.5 and Chamfer of the estimator on held-out scenes")
-    p.add_argument("--weights", type=Path, required=True, help="estimator weights (defcorn-train estimator --export)")
+    p.add_argument("--weights", type=Path, default=None, help="estimator weights (defcorn-train estimator --export)")
+    p.add_argument("--oracle", action="store_true",
+                   help="score the training targets (f_enc of the true clouds) instead: the ceiling of any estimator")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="default: the shipped ones")
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
     p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
@@ -166,12 +174,16 @@ def _estimation_eval_parser(sub) -> None:
 
 
 def _eval_estimation(args) -> dict:
-    from defcorn_agent.estimator.evaluate import evaluate_estimator, make_refiner
+    from defcorn_agent.estimator.evaluate import evaluate_estimator, evaluate_targets, make_refiner
     from defcorn_agent.estimator.train import load_estimator
     from defcorn_agent.oricorn.weights import load_weights
 
-    params, config, _ = load_estimator(args.weights)
+    if args.oracle == (args.weights is not None):
+        raise SystemExit("defcorn-eval estimation: give exactly one of --weights and --oracle")
     oricorn_params, oricorn_config, _ = load_weights(args.oricorn_weights)
+    if args.oracle:
+        return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes)
+    params, config, _ = load_estimator(args.weights)
     refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
                               args.refine_stride, args.refine_sets)
                  if args.refine_steps else None)
@@ -220,19 +232,41 @@ def _eval_planning(args) -> dict:
     return run(args)
 
 
-def _run(prog: str, commands: dict, argv: list[str] | None) -> int:
+def _pickplace_eval_parser(sub) -> None:
+    from defcorn_agent.pickplace_eval import add_arguments
+
+    add_arguments(sub.add_parser("pickplace", help="language pick-and-place episodes of PickPlace-v0 with the agent"))
+
+
+def _eval_pickplace(args) -> dict:
+    from defcorn_agent.pickplace_eval import run
+
+    return run(args)
+
+
+def _run(prog: str, commands: dict, argv: list[str] | None, tables: dict | None = None) -> int:
     """Parse ``argv`` for ``commands`` {name: (add_parser(sub), handler(args) -> dict)}; print the handler's
-    result as JSON (and write it to ``--out`` where the command has one)."""
+    result as JSON (and write it to ``--out`` where the command has one). Commands with a table spec
+    ({name: tables.TableSpec}) also take ``--table PATH``."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="component", required=True)
     for add_parser, _ in commands.values():
         add_parser(sub)
+    for name in tables or {}:
+        sub.choices[name].add_argument("--table", type=Path, default=None,
+                                       help="also write the result as a Markdown table beside the paper's numbers "
+                                            "and the targets here, and as CSV beside it (.csv)")
     args = parser.parse_args(argv)
-    text = json.dumps(commands[args.component][1](args), indent=2)
+    result = commands[args.component][1](args)
+    text = json.dumps(result, indent=2)
     print(text)
     if getattr(args, "out", None):
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
+    if getattr(args, "table", None):
+        from defcorn_agent.tables import write_table
+
+        write_table(result, tables[args.component], args.table)
     return 0
 
 
@@ -243,11 +277,14 @@ def train_main(argv: list[str] | None = None) -> int:
 
 
 def eval_main(argv: list[str] | None = None) -> int:
+    from defcorn_agent.tables import TABLES
+
     return _run("defcorn-eval", {"oricorn": (_eval_parser, _eval_oricorn),
                                  "estimation": (_estimation_eval_parser, _eval_estimation),
                                  "grounding": (_grounding_eval_parser, _eval_grounding),
                                  "motion": (_planning_eval_parser("motion"), _eval_planning),
-                                 "grasp": (_planning_eval_parser("grasp"), _eval_planning)}, argv)
+                                 "grasp": (_planning_eval_parser("grasp"), _eval_planning),
+                                 "pickplace": (_pickplace_eval_parser, _eval_pickplace)}, argv, TABLES)
 
 
 if __name__ == "__main__":

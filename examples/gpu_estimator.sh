@@ -1,19 +1,21 @@
 #!/usr/bin/env bash
-# GPU pipeline on top of the shipped oriCORN and CLIP: the estimator's data, training of DEF (with the
-# NonDM and DETR3D-style baselines beside it for part of the time), then every benchmark that needs a
-# GPU. Run it through examples/gpu_job.sh (see README "GPU"):
+# GPU pipeline on top of the shipped oriCORN: the estimator's data, DEF continued from the shipped
+# estimator weights (NonDM and DETR3D-style trained from scratch beside it), the estimation table,
+# and the oracle-perception planning benchmarks on the side. Run it through examples/gpu_job.sh:
 #   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_estimator.sh "$OUT" 560
 # Stages (minutes from the environment, defaults in brackets):
-#   1. TEST scenes, then TRAIN scenes with WORKERS processes for GEN_MINUTES [4.5]; meanwhile on the GPU:
-#      grounding timing (ground-truth states), oriCORN training throughput (THROUGHPUT_MINUTES [1] of
-#      pre-training from scratch, thrown away), benchmarks/train_throughput.py where it exists
-#   2. DEF: DEF1_MINUTES [3.5] on the scenes made by then, then DEF2_MINUTES [8] on all of them
-#      (a resume); NonDM and DETR3D-style train BASELINE_MINUTES [6] each beside DEF's second chunk
-#      FROM_STAGE=2b starts here, on the scenes and checkpoint a stopped run left in runs/
-#   3. estimation (DEF without / with fast / with full refinement; the baselines), grounding among
-#      DEF's estimates, motion planning (oracle and estimated states)   -> results.tgz
-# Products (top of runs/results): estimators.tgz (three weights folders), def_checkpoint.tgz (resumable),
-# results.tgz (every JSON and training log).
+#   1. TEST scenes, then TRAIN scenes with WORKERS [12] processes for GEN_MINUTES [4]; beside them the
+#      oracle ceiling of the estimation table and benchmarks/train_throughput.py; from DEF1_START_MINUTES
+#      [1] DEF trains DEF1_MINUTES [3] on the scenes made so far, from INIT_WEIGHTS [assets/estimator]
+#      ("" = random)
+#   2. DEF DEF2_MINUTES [9] on all scenes at LEARNING_RATE [4e-4], then DEF3_MINUTES [2.5] at
+#      FINAL_LEARNING_RATE [1e-4] (resumes); the BASELINES [nondm detr3d] the same two chunks from
+#      scratch; beside them motion and grasp benchmarks with oracle states for PLAN_MINUTES [10]
+#      FROM_STAGE=2 starts here, on the scenes and checkpoint a stopped run left in runs/
+#   3. estimation table: DEF without / with fast refinement (timed alone), DEF at THRESHOLD_LOW [0.2]
+#      and the baselines together, EVAL_MINUTES [1] each                     -> results.tgz
+# Products (top of runs/results): estimators.tgz (weights folders), def_checkpoint.tgz (resumable),
+# results.tgz (every JSON and training log). MODEL=small IMAGE_SIZE=16x28 makes a CPU smoke run.
 set -u
 res=${res:-runs/results}
 logs=$res/logs
@@ -23,65 +25,73 @@ eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.ex
 train_cli=(python -m defcorn_agent.cli)
 log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2  # later chunks reuse
 nvidia-smi -L > "$logs/device.txt" 2>&1
 size=${IMAGE_SIZE:-64x112}
+baselines=${BASELINES-nondm detr3d}  # BASELINES="": DEF alone
 
-def_train() {  # variant, minutes
-  "${train_cli[@]}" estimator --workdir "runs/$1" --data runs/scenes --variant "$1" --model "$model" \
-    --batch-size "${BATCH:-32}" --minutes "$2" --log-every 50 --no-progress >> "$logs/train_$1.log" 2>&1
+def_train() {  # variant, minutes, learning rate, extra options
+  local variant=$1 minutes=$2 lr=$3; shift 3
+  "${train_cli[@]}" estimator --workdir "runs/$variant" --data runs/scenes --variant "$variant" --model "$model" \
+    --batch-size "${BATCH:-32}" --minutes "$minutes" --learning-rate "$lr" --log-every 50 --no-progress "$@" \
+    >> "$logs/train_$variant.log" 2>&1
 }
-if [ "${FROM_STAGE:-1}" = 1 ]; then  # FROM_STAGE=2b: scenes and DEF's first chunk are there already
-  log "1 scenes ($((${WORKERS:-12})) workers, ${GEN_MINUTES:-4.5} min); grounding timing and training throughput beside"
+init=${INIT_WEIGHTS-assets/estimator}
+init_options=()
+[ -n "$init" ] && init_options=(--init-weights "$init")
+if [ "${FROM_STAGE:-1}" = 1 ]; then
+  log "1 scenes (${WORKERS:-12} workers, ${GEN_MINUTES:-4} min); oracle ceiling and training throughput beside"
   "${train_cli[@]}" --help > /dev/null  # import once before the workers start
   python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards "${TEST_SHARDS:-4}" --seed 7 \
     --image-size "$size" --workers 2 --no-progress > "$logs/scenes_test.log" 2>&1
   python -m defcorn_env.datagen.cli scenes --out runs/scenes --shards 1000 --image-size "$size" --workers "${WORKERS:-12}" \
-    --minutes "${GEN_MINUTES:-4.5}" --no-progress > "$logs/scenes.log" 2>&1 &
+    --minutes "${GEN_MINUTES:-4}" --no-progress > "$logs/scenes.log" 2>&1 &
   gen_pid=$!
-  timeout 150 "${eval_cli[@]}" grounding --data runs/scenes_test --scenes "${GROUNDING_SCENES:-30}" --timing-scenes 10 \
-    --no-progress --out "$logs/grounding_gt.json" > "$logs/grounding_gt.log" 2>&1
-  timeout 150 "${train_cli[@]}" oricorn --workdir runs/oricorn_throughput --model "$model" --minutes "${THROUGHPUT_MINUTES:-1}" \
-    --batch-size 256 --object-chunk 256 --eval-every 1000000 --log-every 20 --no-progress > "$logs/oricorn_throughput.log" 2>&1
-  cp runs/oricorn_throughput/metrics.jsonl "$logs/metrics_oricorn_throughput.jsonl"
-  [ -f benchmarks/train_throughput.py ] && timeout 120 python benchmarks/train_throughput.py --model "$model" \
-    --seconds "${THROUGHPUT_SECONDS:-15}" --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
-  sleep "$(python -c "print(max(0, 60 * ${DEF1_START_MINUTES:-2.5} - $SECONDS))")"
-
-  log "2a DEF on the scenes made so far (${DEF1_MINUTES:-3.5} min)"
-  def_train def "${DEF1_MINUTES:-3.5}"
-  wait "$gen_pid"
+  { "${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 2 \
+      --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
+    [ -f benchmarks/train_throughput.py ] && timeout 120 python benchmarks/train_throughput.py --model "$model" \
+      --seconds "${THROUGHPUT_SECONDS:-15}" --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
+  } &
+  sleep "$(python -c "print(max(0, 60 * ${DEF1_START_MINUTES:-1} - $SECONDS))")"
+  log "1b DEF on the scenes made so far (${DEF1_MINUTES:-3} min), from ${init:-random weights}"
+  def_train def "${DEF1_MINUTES:-3}" "${LEARNING_RATE:-4e-4}" "${init_options[@]}"
+  wait
 fi
 python -m defcorn_env.datagen.cli report runs/scenes > "$logs/scenes_report.json" 2>&1
-log "2b DEF on all scenes (${DEF2_MINUTES:-8} min); NonDM and DETR3D-style beside (${BASELINE_MINUTES:-6} min)"
-baselines=${BASELINES-nondm detr3d}  # BASELINES="": DEF alone
-def_train def "${DEF2_MINUTES:-8}" &
-for variant in $baselines; do def_train "$variant" "${BASELINE_MINUTES:-6}" & done
-wait
+log "2 DEF and baselines on all scenes (${DEF2_MINUTES:-9} + ${DEF3_MINUTES:-2.5} min); oracle planning beside"
+plan() {  # task, extra options
+  local task=$1; shift
+  timeout "$(python -c "print(int(60 * ${PLAN_MINUTES:-10} + 120))")" "${eval_cli[@]}" "$task" --scenes 200 \
+    --minutes "${PLAN_MINUTES:-10}" --no-progress --out "$logs/${task}_oracle.json" "$@" > "$logs/${task}_oracle.log" 2>&1
+}
+plan motion --orion-scenes 3 &
+plan grasp &
+training=()
 for variant in def $baselines; do
-  "${train_cli[@]}" estimator --workdir "runs/$variant" --export "runs/$variant/weights" --data runs/scenes \
-    >> "$logs/train_$variant.log" 2>&1
-  cp "runs/$variant/metrics.jsonl" "$logs/metrics_$variant.jsonl"
+  { def_train "$variant" "${DEF2_MINUTES:-9}" "${LEARNING_RATE:-4e-4}"
+    def_train "$variant" "${DEF3_MINUTES:-2.5}" "${FINAL_LEARNING_RATE:-1e-4}"
+    "${train_cli[@]}" estimator --workdir "runs/$variant" --export "runs/$variant/weights" --data runs/scenes \
+      >> "$logs/train_$variant.log" 2>&1
+    cp "runs/$variant/metrics.jsonl" "$logs/metrics_$variant.jsonl"
+  } &
+  training+=($!)
 done
+wait "${training[@]}"
 tar czf "$res/estimators.tgz.part" $(for v in def $baselines; do echo "runs/$v/weights"; done) && \
   mv "$res/estimators.tgz.part" "$res/estimators.tgz"
 tar czf "$res/def_checkpoint.tgz.part" runs/def/checkpoint && mv "$res/def_checkpoint.tgz.part" "$res/def_checkpoint.tgz"
 
-log "3 estimation, grounding among estimates, motion planning"
-estimation() {  # name, weights, minutes, extra options
-  local name=$1 weights=$2 minutes=$3; shift 3
+log "3 estimation table"
+estimation() {  # name, weights, extra options
+  local name=$1 weights=$2; shift 2
   "${eval_cli[@]}" estimation --weights "$weights" --data runs/scenes_test --samples 32 --max-scenes 256 \
-    --minutes "$minutes" --out "$logs/estimation_$name.json" "$@" > "$logs/eval_$name.log" 2>&1
+    --minutes "${EVAL_MINUTES:-1}" --out "$logs/estimation_$name.json" "$@" > "$logs/eval_$name.log" 2>&1
 }
-estimation def runs/def/weights "${EVAL_MINUTES:-1.2}"
-estimation def_fast_refine runs/def/weights "${EVAL_MINUTES:-1.2}" --refine-steps 30 --refine-stride 4 --refine-sets 4
-estimation def_full_refine runs/def/weights "${EVAL_MINUTES:-1.2}" --refine-steps 100 --refine-stride 2
-for variant in $baselines; do estimation "$variant" "runs/$variant/weights" "${EVAL_MINUTES:-1.2}" & done
-wait
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"  # again at the end
-timeout 150 "${eval_cli[@]}" grounding --data runs/scenes_test --scenes "${GROUNDING_SCENES:-30}" --timing-scenes 3 \
-  --estimator runs/def/weights --no-progress --out "$logs/grounding_est.json" > "$logs/grounding_est.log" 2>&1
-timeout 200 "${eval_cli[@]}" motion --scenes 200 --minutes "${PLAN_MINUTES:-1.5}" --orion-scenes 2 --no-progress \
-  --estimator runs/def/weights --samples 8 --out "$logs/motion.json" > "$logs/motion.log" 2>&1
+estimation def runs/def/weights
+estimation def_fast_refine runs/def/weights --refine-steps 30 --refine-stride 4 --refine-sets 4
+estimation def_low_threshold runs/def/weights --threshold "${THRESHOLD_LOW:-0.2}" &
+for variant in $baselines; do estimation "$variant" "runs/$variant/weights" & done
+wait  # also for the planning benchmarks
 log "done"
 tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
 touch "$res/done"

@@ -83,3 +83,36 @@ def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):
                                 "--data", str(root / "scenes"), "--samples", "2", "--minutes", "0",
                                 "--out", str(tmp_path / "budget.json")]) == 0
     assert json.loads((tmp_path / "budget.json").read_text())["num_scenes"] == 1  # the budget ran out in scene 1
+
+
+def test_starts_from_exported_weights_with_a_fresh_optimiser(setup, tmp_path):
+    from defcorn_agent.estimator.train import export_estimator, load_estimator
+
+    root, weights, config, _ = setup
+    exported = export_estimator(root / "run" / "checkpoint", tmp_path / "def")
+    run = train_estimator(tmp_path / "warm", root / "scenes", minutes=5, max_steps=1, config=config, train=TRAIN,
+                          oricorn_weights=weights, progress=False, init_weights=exported)
+    assert run["step"] == 1  # step counts restart: only the parameters come from the weights
+    trained, fresh = load_estimator(exported)[0], load_estimator(tmp_path / "def")[0]
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), trained, fresh))
+    warm_rows = [json.loads(line) for line in (tmp_path / "warm" / "metrics.jsonl").read_text().splitlines()]
+    cold_rows = [json.loads(line) for line in (root / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert warm_rows[0]["loss"] < 0.8 * cold_rows[0]["loss"]  # it starts where the exported run ended
+    other = save(tmp_path / "other_oricorn", init_params(jax.random.PRNGKey(1), oricorn_configs.small_config()),
+                 {"model": dataclasses.asdict(oricorn_configs.small_config())}, step=0)
+    with pytest.raises(CheckpointError, match="other oriCORN weights"):
+        train_estimator(tmp_path / "mismatch", root / "scenes", minutes=5, max_steps=1, config=config, train=TRAIN,
+                        oricorn_weights=other, progress=False, init_weights=exported)
+
+
+def test_oracle_estimation_scores_the_training_targets(setup, tmp_path, capsys):
+    from defcorn_agent import cli as agent_cli
+
+    root, weights, _, _ = setup
+    assert agent_cli.eval_main(["estimation", "--oracle", "--oricorn-weights", str(weights), "--data",
+                                str(root / "scenes"), "--max-scenes", "2", "--out", str(tmp_path / "oracle.json")]) == 0
+    result = json.loads((tmp_path / "oracle.json").read_text())
+    assert result["variant"] == "oracle targets" and result["num_scenes"] == 2
+    assert result["num_predictions"] == result["num_ground_truth"] >= 2  # every true object, once
+    with pytest.raises(SystemExit, match="exactly one of --weights and --oracle"):
+        agent_cli.eval_main(["estimation", "--data", str(root / "scenes")])

@@ -5,6 +5,7 @@ Each scene of a ``defcorn-datagen scenes`` folder (use ``--split test``: novel s
 slots is scored (refinement, when given, re-ranks the sets by mask IoU instead). Every kept slot
 becomes a surface cloud sampled from f_occ, and boxes / IoU / AP come from ``metrics``. Timings
 are wall-clock per scene after a warm-up scene (compilation excluded), on the default device.
+``evaluate_targets`` scores the training targets themselves the same way: the ceiling of the table.
 """
 from __future__ import annotations
 
@@ -16,10 +17,12 @@ import jax
 import numpy as np
 
 from defcorn_agent.estimator.config import EstimatorConfig
+from defcorn_agent.estimator.data import ground_truth_states
 from defcorn_agent.estimator.diffusion import Estimate, estimate
 from defcorn_agent.estimator.metrics import evaluate_scenes, occupancy_point_cloud
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import occupancy
+from defcorn_agent.oricorn.state import ObjectState
 from defcorn_env.objects import CATEGORIES
 
 PAPER = {"AP25": 0.528, "AP50": 0.109, "total_s": 0.349}   # DEF-oriCORN, the paper's estimation table
@@ -59,7 +62,35 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
     return refine_fn
 
 
+def _score_scenes(predict: Callable[[int, dict], tuple[ObjectState, np.ndarray, np.ndarray]], oricorn_params,
+                  oricorn_config: OricornConfig, scenes: str | Path, max_scenes: int | None, num_points: int,
+                  seed: int, progress: bool, minutes: float | None) -> dict:
+    """evaluate_scenes' numbers over (up to ``max_scenes``) scenes of a folder, stopping after the scene in
+    which ``minutes`` of wall time run out. predict(i, record) -> (states with leading (N,), kept slot
+    indices, their confidences); each kept slot becomes a cloud sampled from f_occ."""
+    from tqdm import tqdm
 
+    from defcorn_env.datagen import ShardLoader
+
+    occ_fn = lambda s, q: occupancy(oricorn_params, s, q, oricorn_config)  # noqa: E731
+    clouds = jax.jit(jax.vmap(lambda s, k: occupancy_point_cloud(occ_fn, s, k, num_points)))
+    loader = ShardLoader(scenes, 1, shuffle=False, device_put=False)
+    total = loader.num_items if max_scenes is None else min(max_scenes, loader.num_items)
+    preds, confs, gts, cats = [], [], [], []
+    key, deadline = jax.random.PRNGKey(seed), time.perf_counter() + 60 * (minutes if minutes is not None else np.inf)
+    for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
+        if i >= total or (i and time.perf_counter() > deadline):
+            break
+        record = {k: v[0] for k, v in batch.items()}
+        states, kept, confidences = predict(i, record)
+        keys = jax.random.split(jax.random.fold_in(key, 10**6 + i), states.c.shape[0])
+        points = np.asarray(clouds(states, keys))
+        preds.append([points[k] for k in kept])
+        confs.append([float(c) for c in confidences])
+        valid = np.flatnonzero(record["object_mask"])
+        gts.append([record["points"][k] for k in valid])
+        cats.append([CATEGORIES[int(record["category"][k])] for k in valid])
+    return evaluate_scenes(preds, confs, gts, cats)
 
 
 def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,
@@ -75,20 +106,9 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
     Returns evaluate_scenes' numbers plus inference_s / refinement_s / total_s (mean per scene) and the
     paper's numbers and targets for comparison.
     """
-    from tqdm import tqdm
+    key, times = jax.random.PRNGKey(seed), []
 
-    from defcorn_env.datagen import ShardLoader
-
-    occ_fn = lambda s, q: occupancy(oricorn_params, s, q, oricorn_config)  # noqa: E731
-    clouds = jax.jit(jax.vmap(lambda s, k: occupancy_point_cloud(occ_fn, s, k, num_points)))
-    loader = ShardLoader(scenes, 1, shuffle=False, device_put=False)
-    total = loader.num_items if max_scenes is None else min(max_scenes, loader.num_items)
-    preds, confs, gts, cats, times = [], [], [], [], []
-    key, deadline = jax.random.PRNGKey(seed), time.perf_counter() + 60 * (minutes if minutes is not None else np.inf)
-    for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
-        if i >= total or (i and time.perf_counter() > deadline):
-            break
-        record = {k: v[0] for k, v in batch.items()}
+    def predict(i: int, record: dict):
         args = (params, record["rgb"], record["intrinsics"], record["extrinsics"], record["view_mask"])
         run = lambda: jax.block_until_ready(estimate(*args, config=config, key=jax.random.fold_in(key, i),  # noqa: E731
                                                      num_samples=num_samples, threshold=threshold))
@@ -106,18 +126,35 @@ def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_
             refinement, best = time.perf_counter() - start, int(np.argmax(scores))
         times.append((inference, refinement))
         kept = np.flatnonzero(np.asarray(result.keep[best]))
-        states = jax.tree.map(lambda x: x[best], result.states)
-        points = np.asarray(clouds(states, jax.random.split(jax.random.fold_in(key, 10**6 + i), config.num_slots)))
-        preds.append([points[k] for k in kept])
-        confs.append([float(result.confidence[best, k]) for k in kept])
-        valid = np.flatnonzero(record["object_mask"])
-        gts.append([record["points"][k] for k in valid])
-        cats.append([CATEGORIES[int(record["category"][k])] for k in valid])
-    numbers = evaluate_scenes(preds, confs, gts, cats)
+        return jax.tree.map(lambda x: x[best], result.states), kept, np.asarray(result.confidence[best])[kept]
+
+    numbers = _score_scenes(predict, oricorn_params, oricorn_config, scenes, max_scenes, num_points, seed,
+                            progress, minutes)
     inference_s, refinement_s = (float(np.mean(t)) for t in zip(*times))
-    device = jax.devices()[0]
     return {**numbers, "inference_s": inference_s, "refinement_s": refinement_s,
             "total_s": inference_s + refinement_s, "num_samples": num_samples, "variant": config.variant,
             "threshold": config.conf_threshold if threshold is None else threshold,
-            "num_scenes_timed": len(times),
-            "device": f"{device.platform}:{device.device_kind}", "paper": PAPER, "targets": TARGETS}
+            "num_scenes_timed": len(times), "device": _device(), "paper": PAPER, "targets": TARGETS}
+
+
+def evaluate_targets(oricorn_params, oricorn_config: OricornConfig, scenes: str | Path, max_scenes: int | None = None,
+                     num_points: int = 512, seed: int = 0, progress: bool = True, minutes: float | None = None) -> dict:
+    """The ceiling of any estimator trained on these targets: the same numbers for the training targets
+    themselves (f_enc of each true surface cloud, every object kept at confidence 1).
+
+    What it loses against 1.0 is oriCORN's: f_occ's decoded shapes (e.g. thin walls) and the box fit.
+    """
+    def predict(_: int, record: dict):
+        batch = {k: v[None] for k, v in record.items() if isinstance(v, np.ndarray)}
+        states = jax.tree.map(lambda x: x[0], ground_truth_states(oricorn_params, oricorn_config, batch))
+        kept = np.flatnonzero(record["object_mask"])
+        return states, kept, np.ones(len(kept))
+
+    numbers = _score_scenes(predict, oricorn_params, oricorn_config, scenes, max_scenes, num_points, seed,
+                            progress, minutes)
+    return {**numbers, "variant": "oracle targets", "device": _device(), "paper": PAPER, "targets": TARGETS}
+
+
+def _device() -> str:
+    device = jax.devices()[0]
+    return f"{device.platform}:{device.device_kind}"

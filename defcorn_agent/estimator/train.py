@@ -63,11 +63,14 @@ def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
 def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_steps: int | None = None,
                     config: EstimatorConfig | None = None, train: EstimatorTrainConfig = EstimatorTrainConfig(),
                     oricorn_weights: str | Path | None = None, progress: bool = True,
-                    dp: DataParallel | None = None) -> dict:
+                    dp: DataParallel | None = None, init_weights: str | Path | None = None) -> dict:
     """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary.
 
     ``train.batch_size`` is the global batch, split over ``dp`` (default: every device of every process);
-    only process 0 writes the checkpoint and metrics.
+    only process 0 writes the checkpoint and metrics. ``init_weights``: an estimator weights folder
+    (e.g. ``assets/estimator``) to start from instead of random parameters, with a fresh optimiser;
+    it must have ``config``'s parameter shapes and targets from the same oriCORN weights. Ignored when
+    the work folder holds a checkpoint (that is resumed).
     """
     from tqdm import tqdm
 
@@ -83,12 +86,23 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
     ckpt = workdir / "checkpoint"
     meta_config = json.loads(json.dumps({"estimator": dataclasses.asdict(config), "train": dataclasses.asdict(train),
                                          "oricorn_sha256": oricorn_meta["sha256"]}))  # as stored: tuples -> lists
-    state = create_train_state(model.init_params(jax.random.PRNGKey(train.seed), config), train.learning_rate)
+    make_params = lambda: model.init_params(jax.random.PRNGKey(train.seed), config)  # noqa: E731
     step = 0
+    if (ckpt / "meta.json").exists() or init_weights is None:
+        params = make_params()
+    else:
+        params, init_meta = restore_params(init_weights, make_params)
+        if init_meta["config"].get("oricorn_sha256") != oricorn_meta["sha256"]:
+            raise CheckpointError(f"{init_weights} was trained on targets of other oriCORN weights")
+        meta_config["init"] = {"weights": str(init_weights), "sha256": init_meta.get("sha256"),
+                               "step": init_meta.get("step")}
+    state = create_train_state(params, train.learning_rate)
     if (ckpt / "meta.json").exists():
         stored = load_meta(ckpt)["config"]
         if stored.get("estimator") != meta_config["estimator"] or stored.get("oricorn_sha256") != oricorn_meta["sha256"]:
             raise CheckpointError(f"checkpoint {ckpt} was trained with another estimator config or oriCORN weights")
+        if "init" in stored:  # where the first chunk started from stays on record
+            meta_config["init"] = stored["init"]
         state, meta = restore(ckpt, state)
         step = int(meta["step"])
     dp = dp or DataParallel.create()
