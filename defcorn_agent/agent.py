@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import jax
@@ -96,6 +96,11 @@ class AgentConfig:
         """The paper's settings: B = 32 sample sets, top H = 2 after 100 refinement steps, 37,500 grasps."""
         return cls(perception=PerceptionConfig(), grasp=GraspConfig(lift=0.15),
                    motion=MotionConfig(), **overrides)
+
+    def with_estimator(self, weights: Path | None = None, threshold: float | None = None) -> "AgentConfig":
+        """This config with other estimator ``weights`` and slot confidence ``threshold`` (None: keep its own)."""
+        perception = self.perception if threshold is None else replace(self.perception, threshold=threshold)
+        return replace(self, estimator_weights=weights or self.estimator_weights, perception=perception)
 
 
 @dataclass

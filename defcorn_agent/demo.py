@@ -169,14 +169,9 @@ def _reset(env, config: DemoConfig):
 
 
 def _agent(config: DemoConfig):
-    from dataclasses import replace
-
     from defcorn_agent.agent import AgentConfig, DefCornAgent
 
-    agent = config.agent or AgentConfig()
-    perception = agent.perception if config.threshold is None else replace(agent.perception, threshold=config.threshold)
-    return DefCornAgent(replace(agent, estimator_weights=config.estimator or agent.estimator_weights,
-                                perception=perception))
+    return DefCornAgent((config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold))
 
 
 def _execute(env, plan, obs, info):

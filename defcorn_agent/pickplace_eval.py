@@ -17,7 +17,7 @@ import argparse
 import functools
 import time
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -219,10 +219,7 @@ def make_agent(config: PickPlaceEvalConfig) -> DefCornAgent:
     """The agent of ``config`` (its ``estimator`` and ``threshold`` over ``config.agent``'s)."""
     from defcorn_agent.agent import AgentConfig, DefCornAgent
 
-    agent = config.agent or AgentConfig()
-    perception = agent.perception if config.threshold is None else replace(agent.perception, threshold=config.threshold)
-    return DefCornAgent(replace(agent, estimator_weights=config.estimator or agent.estimator_weights,
-                                perception=perception))
+    return DefCornAgent((config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold))
 
 
 def evaluate_pickplace(config: PickPlaceEvalConfig, agent: DefCornAgent | None = None,

@@ -5,8 +5,8 @@
 #   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_agent.sh "$OUT" 560
 # Stages (minutes from the environment, defaults in brackets):
 #   1. benchmarks/pipeline.py, alone on the GPU: PIPELINE_SCENES [6] table scenes with the estimator and
-#      DEF-oriON beside, and the same with oracle states
-#   2. together, each for BENCH_MINUTES [5]: defcorn-eval pickplace (oracle and estimator, WORKERS [4]
+#      DEF-oriON beside, and (PIPELINE_ORACLE [1]) the same with oracle states
+#   2. together, each for BENCH_MINUTES [5]: defcorn-eval pickplace (oracle and estimator, ENV_WORKERS [4]
 #      envs each), grasp and motion (oracle + estimated states), grounding among estimates
 # Products (top of runs/results): results.tgz (every JSON, Markdown table and log).
 set -u
@@ -23,7 +23,7 @@ limit=$(python -c "print(int(60 * $minutes + 180))")  # the budget, compilation 
 log "1 per-stage times (${PIPELINE_SCENES:-6} scenes)"
 python benchmarks/pipeline.py --estimator assets/estimator --orion --scenes "${PIPELINE_SCENES:-6}" \
   --out "$logs/pipeline_gpu_estimator" > "$logs/pipeline_estimator.log" 2>&1
-python benchmarks/pipeline.py --oracle --orion --scenes "${PIPELINE_SCENES:-6}" \
+[ "${PIPELINE_ORACLE:-1}" = 1 ] && python benchmarks/pipeline.py --oracle --orion --scenes "${PIPELINE_SCENES:-6}" \
   --out "$logs/pipeline_gpu_oracle" > "$logs/pipeline_oracle.log" 2>&1
 
 log "2 pick-and-place, grasp, motion, grounding (${minutes} min each, together)"
@@ -32,11 +32,11 @@ bench() {  # name, command...
   timeout "$limit" "${eval_cli[@]}" "$@" --minutes "$minutes" --no-progress --out "$logs/$name.json" \
     --table "$logs/$name.md" > "$logs/$name.log" 2>&1
 }
-bench pickplace_oracle pickplace --oracle --episodes 200 --workers "${WORKERS:-4}" &
-bench pickplace_estimator pickplace --episodes 200 --workers "${WORKERS:-4}" &
+bench pickplace_oracle pickplace --oracle --episodes 200 --workers "${ENV_WORKERS:-4}" &
+bench pickplace_estimator pickplace --episodes 200 --workers "${ENV_WORKERS:-4}" &
 bench grasp grasp --scenes 200 --estimator assets/estimator --samples 8 &
 bench motion motion --scenes 200 --estimator assets/estimator --samples 8 --orion-scenes 2 &
-{ python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards 1 --seed 7 --workers 2 \
+{ [ -f runs/scenes_test/manifest.json ] || python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards 1 --seed 7 --workers 2 \
     --no-progress > "$logs/scenes_test.log" 2>&1
   timeout "$limit" "${eval_cli[@]}" grounding --data runs/scenes_test --scenes 30 --timing-scenes 3 \
   --estimator assets/estimator --no-progress --out "$logs/grounding_est.json" > "$logs/grounding_est.log" 2>&1; } &

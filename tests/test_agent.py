@@ -91,3 +91,13 @@ def test_hold_action_stays_put(env):
     action = hold_action(obs)
     np.testing.assert_allclose(action["path"][0], obs["qpos"][:7])
     assert action["gripper"] == 0 and action["path"].shape == (1, 7)
+
+
+def test_with_estimator_replaces_only_what_is_given(tmp_path):
+    from defcorn_agent.agent import AgentConfig
+
+    base = AgentConfig()
+    assert base.with_estimator() == base
+    changed = base.with_estimator(tmp_path, threshold=0.3)
+    assert changed.estimator_weights == tmp_path and changed.perception.threshold == 0.3
+    assert dataclasses.replace(changed.perception, threshold=base.perception.threshold) == base.perception
