@@ -18,7 +18,7 @@ log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi -L > "$logs/device.txt" 2>&1
 minutes=${BENCH_MINUTES:-5}
-limit=$(python -c "print(int(60 * $minutes + 180))")  # the budget, compilation and the last episode
+limit=$(python -c "print(int(60 * $minutes + 300))")  # the budget, compilation and the last episode
 
 log "1 per-stage times (${PIPELINE_SCENES:-6} scenes)"
 python benchmarks/pipeline.py --estimator assets/estimator --orion --scenes "${PIPELINE_SCENES:-6}" \

@@ -86,18 +86,18 @@ def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):
 
 
 def test_starts_from_exported_weights_with_a_fresh_optimiser(setup, tmp_path):
+    from defcorn_agent.checkpoint import load_meta
     from defcorn_agent.estimator.train import export_estimator, load_estimator
 
     root, weights, config, _ = setup
     exported = export_estimator(root / "run" / "checkpoint", tmp_path / "def")
-    run = train_estimator(tmp_path / "warm", root / "scenes", minutes=5, max_steps=1, config=config, train=TRAIN,
+    run = train_estimator(tmp_path / "warm", root / "scenes", minutes=5, max_steps=0, config=config, train=TRAIN,
                           oricorn_weights=weights, progress=False, init_weights=exported)
-    assert run["step"] == 1  # step counts restart: only the parameters come from the weights
-    trained, fresh = load_estimator(exported)[0], load_estimator(tmp_path / "def")[0]
+    assert run["step"] == 0  # step counts restart: only the parameters come from the weights
+    started = export_estimator(tmp_path / "warm" / "checkpoint", tmp_path / "started")
+    trained, fresh = load_estimator(exported)[0], load_estimator(started)[0]
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), trained, fresh))
-    warm_rows = [json.loads(line) for line in (tmp_path / "warm" / "metrics.jsonl").read_text().splitlines()]
-    cold_rows = [json.loads(line) for line in (root / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert warm_rows[0]["loss"] < 0.8 * cold_rows[0]["loss"]  # it starts where the exported run ended
+    assert load_meta(tmp_path / "warm" / "checkpoint")["config"]["init"]["step"] == load_meta(exported)["step"]
     other = save(tmp_path / "other_oricorn", init_params(jax.random.PRNGKey(1), oricorn_configs.small_config()),
                  {"model": dataclasses.asdict(oricorn_configs.small_config())}, step=0)
     with pytest.raises(CheckpointError, match="other oriCORN weights"):

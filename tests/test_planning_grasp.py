@@ -3,6 +3,7 @@ trained weights), the open gripper's f_occ check tells a can between the fingers
 oracle grasp planned with the shipped weights holds a can through a 10 cm lift under physics."""
 import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.collision import make_obstacles, points_in_solids
 from defcorn_agent.planning.grasp import (
     GraspConfig, antipodal_scores, finger_segment, gripper_logits, gripper_points, palm_points, plan_grasp,
-    ray_antipodal_scores, sample_hand_poses, score_grasps, segment_points,
+    probe_points, ray_antipodal_scores, sample_hand_poses, score_grasps, segment_points, shape_logits,
 )
 from defcorn_agent.planning.scene import oracle_states, true_objects
 from defcorn_env.objects import ObjectSpec, library_shape_ids
@@ -180,3 +181,35 @@ def test_oracle_grasp_holds_a_can_through_the_lift():
     _, reward, _, _, info = env.step({"path": stages["lift"][None], "gripper": 1})
     assert info["held"] and reward == 1.0  # fetch: lifted 10 cm and held
     env.close()
+
+
+def test_ray_contacts_also_need_pads_clear_of_the_probe_occupancy():
+    """f_ray under-estimates hollow shapes: a wall that only the probe occupancy sees at a pad rejects the grasp."""
+    rot, trans = (jnp.asarray(np.stack(v), jnp.float32) for v in zip(*POSES[:1]))
+    ends = segment_points(rot, trans, 2)
+    args = (cylinder_rays, ends[:, 0], ends[:, 1], rot[:, :, 2], palm_points(rot, trans, 5),
+            jnp.array([0, 0, HEIGHT / 2]), 0.5, 0.5, 0.6, 0.003)
+    probes = probe_points(rot, trans, 0.003)
+    assert probes.shape[1] == probe_points(rot, trans).shape[1] + 6  # one margin probe per pad and height
+    left_pad = ends[0, 0]
+    wall = lambda x: 10.0 * (0.006 - jnp.linalg.norm(x - left_pad, axis=-1))  # noqa: E731  (a wall at the left pad)
+    free = lambda x: -jnp.ones(x.shape[0])  # noqa: E731
+    assert float(ray_antipodal_scores(*args, free, probes)[0][0]) > 0.95
+    assert float(ray_antipodal_scores(*args, wall, probes)[0][0]) == 0.0
+    # The f_occ contacts take their clearance from probe_fn when given one.
+    pts = segment_points(rot, trans, 80)
+    assert float(antipodal_scores(cylinder, pts, jnp.array([0, 0, HEIGHT / 2]), 0.5, 0.5, probes)[0][0]) > 0.95
+    assert float(antipodal_scores(cylinder, pts, jnp.array([0, 0, HEIGHT / 2]), 0.5, 0.5, probes, wall)[0][0]) == 0.0
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
+def test_shape_logits_count_the_representative_points_as_occupied(can_on_table):
+    params, config, _, obstacles = can_on_table
+    can = jax.tree.map(lambda x: x[0, 0], obstacles.objects)
+    away = jnp.array([[0.9, 0.4, 0.75]], jnp.float32)
+    moved = ObjectState(z=can.z, c=can.c, p=jnp.broadcast_to(away, can.p.shape))
+    near, far = away + jnp.array([0.0, 0.0, 0.006]), away + jnp.array([0.0, 0.0, 0.03])
+    queries = jnp.concatenate([near, far])
+    occ = np.asarray(shape_logits(params, moved, queries, config, 0.0))
+    aug = np.asarray(shape_logits(params, moved, queries, config, 0.01))
+    assert np.all(occ < 0) and aug[0] > 0 and aug[1] < 0   # inside only within rep_radius of p

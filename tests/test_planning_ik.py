@@ -55,3 +55,10 @@ def test_pick_and_place_stages(ik):
     np.testing.assert_allclose(ik.fk(placed["preplace"])[:3, 3], [0.45, -0.2, 0.7], atol=3e-3)
     with pytest.raises(IKError, match="grasp"):
         grasp_configurations(ik, pose(DOWN, [0.3, 0.0, -0.5]), robot.HOME_QPOS)
+
+
+def test_position_only_solve_ignores_the_orientation(ik):
+    target = pose(DOWN, [0.5, 0.1, 0.65])
+    tilted = pose(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]) @ DOWN, [0.5, 0.1, 0.65])
+    q = ik.solve(tilted, robot.HOME_QPOS, orientation=False, restarts=2)
+    assert np.linalg.norm(ik.fk(q)[:3, 3] - target[:3, 3]) <= ik.config.position_tolerance + 1e-9

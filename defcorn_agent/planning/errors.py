@@ -18,7 +18,15 @@ class NoPathError(PlanningError):
 
 
 class NoGraspError(PlanningError):
-    """No sampled grasp is collision-free, antipodal and reachable."""
+    """No sampled grasp is collision-free, antipodal and reachable; ``reason`` says which step left none:
+    "antipodal" (no candidate has two contacts), "collision" (none of the checked ones is free) or
+    "reach" (IK or the arm's approach failed on every free one tried)."""
+
+    REASONS = ("antipodal", "collision", "reach")
+
+    def __init__(self, message: str, reason: str | None = None):
+        super().__init__(message)
+        self.reason = reason
 
 
 class NoPlacementError(PlanningError):

@@ -26,7 +26,7 @@ import numpy as np
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.collision import CollisionChecker
-from defcorn_agent.planning.errors import PlanningError
+from defcorn_agent.planning.errors import NoGraspError, PlanningError
 from defcorn_agent.planning.grasp import GraspConfig, plan_grasp
 from defcorn_agent.planning.ik import PandaIK
 from defcorn_agent.planning.latent_robot import build_latent_robot
@@ -182,21 +182,34 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
         reach = plan_motion(checker, q0, chosen.configurations["pregrasp"], motion)
         row["motion_s"] = time.perf_counter() - start
     except PlanningError as exc:
-        return {**row, "success": False, "failure": type(exc).__name__}
+        reason = getattr(exc, "reason", None) if isinstance(exc, NoGraspError) else None
+        return {**row, "success": False, "failure": type(exc).__name__ + (f": {reason}" if reason else "")}
     path = np.concatenate([reach.action(), chosen.configurations["grasp"][None]])
     if len(path) > env.config.max_waypoints:
         return {**row, "success": False, "failure": "path too long"}
+    target = env.command.target_index
+    before = _object_positions(env)[target]
     env.step({"path": path, "gripper": 0})  # the fingers close on an arm at rest, in an action of their own
+    pushed = float(np.linalg.norm(_object_positions(env)[target] - before))
     _, _, _, _, info = env.step({"path": path[-1:], "gripper": 1})
     closed_on_target = bool(info["held"])
     _, reward, _, _, info = env.step({"path": chosen.configurations["lift"][None], "gripper": 1})
-    failure = None if reward else ("missed" if not closed_on_target else "dropped" if not info["held"] else "low")
+    # Evaluation only (the planner never sees it): the target moved > 1 cm while the open hand reached it.
+    missed = "missed (pushed on approach)" if pushed > 0.01 else "missed"
+    failure = None if reward else (missed if not closed_on_target else "dropped" if not info["held"] else "low")
     return {**row, "success": bool(reward), "failure": failure, "held_after_close": float(closed_on_target),
+            "pushed_on_approach_m": pushed,
             "score": chosen.score, "total_s": scene.seconds + row["grasp_s"] + row["motion_s"],
             "plan_s": row["grasp_s"] + row["motion_s"]}
 
 
-GRASP_KEYS = ("score", "held_after_close", "perception_s", "grasp_s", "motion_s", "plan_s", "total_s")
+def _object_positions(env) -> np.ndarray:
+    """True object centres (K, 3) of a pick-and-place env now (evaluation only)."""
+    return np.array([env.data.xpos[body] for body in env._built.object_bodies])
+
+
+GRASP_KEYS = ("score", "held_after_close", "pushed_on_approach_m", "perception_s", "grasp_s", "motion_s", "plan_s",
+              "total_s")
 
 
 def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,

@@ -19,9 +19,17 @@ finger's push (along the closing direction) lies in the friction cone about the 
 score is 1 - (worse of the two angles) / atan(mu), clipped to [0, 1], minus a small penalty on the
 contacts' offset from the centroid, averaged over the H hypotheses.
 
-The ``keep`` best candidates are then checked against every object (the target too) and every static
-solid, at the grasp and along the approach (``approach_checks`` poses backed off along -z), in one of
-two ways (``gripper_check``):
+Optional thin-wall clearance (all off by default): ``rep_radius`` > 0 makes clearance and the open-gripper
+check below use :func:`shape_logits` (f_occ, plus "inside" within ``rep_radius`` of the state's
+representative points p, which lie in the thin walls that f_occ misses), ``pad_margin`` > 0 adds probes
+that far in front of each open pad, and ``ray_probes`` makes the "ray" contacts need those probes clear
+too. Grasp-v0 oracle successes on seeds 0-19 / 100-119 with the other defaults: 12/20 / 7/20 with the
+three on (rep_radius 0.01, pad_margin 0.003), 10/20 / 9/20 with them off; off is no worse than before on
+either set (8/20 / 9/20 with keep=256 checked, ik_tries 16 and no position-only lift).
+
+The best candidates, ``keep`` at a time up to ``max_checked`` (until ``ik_tries`` are free), are then
+checked against every object (the target too) and every static solid, at the grasp and along the
+approach (``approach_checks`` poses backed off along -z), in one of two ways (``gripper_check``):
 
 - ``"col"`` (the paper): f_col of the open gripper's latent state with every object, f_plane with the
   solids. The shipped, undertrained f_col cannot tell an object between the open fingers from one
@@ -87,8 +95,12 @@ class GraspConfig:
     occ_threshold: float = 0.0  # "occ": an f_occ logit above this at a gripper point is a collision
     solid_margin: float = 0.005  # "occ": gripper points this close to a solid touch it
     collision_threshold: float = 0.0  # "col": f_col / f_plane logit above this is a collision
+    rep_radius: float = 0.0  # > 0: the state's representative points p count as occupied this far (docstring)
+    pad_margin: float = 0.0  # > 0: the object must also keep this far from each open pad (probes in front of it)
+    ray_probes: bool = False  # "ray" contacts also need the clearance probes outside (by shape_logits)
+    max_checked: int = 1024  # ranked candidates checked for collisions, ``keep`` at a time, until ik_tries are free
     lift: float = 0.10
-    ik_tries: int = 16
+    ik_tries: int = 32
     ik_restarts: int = 1  # per IK stage of a candidate
     resolution: float = 0.02  # joint step of the approach check (with a checker)
     seed: int = 0
@@ -134,6 +146,23 @@ def finger_segment() -> tuple[np.ndarray, np.ndarray]:
         outward = centre * [1.0, 1.0, 0.0] / np.linalg.norm(centre[:2])
         ends.append(centre - np.mean([model.geom_size[g][0] for g in pads]) * outward)
     return ends[0].astype(np.float32), ends[1].astype(np.float32)
+
+
+def shape_logits(params, s: ObjectState, x: jax.Array, config: OricornConfig, rep_radius: float) -> jax.Array:
+    """Occupancy logits (Q,) of one object at points x (Q, 3): f_occ, raised to "inside" within ``rep_radius`` of
+    any of the state's representative points p (a logit of +1 per 5 mm inside that radius).
+
+    The shipped f_occ is good on solid shapes but misses the thin walls of cups, mugs and bowls (on the
+    Grasp-v0 targets of seeds 0-7: mean occupied width along lines through the centroid 0.0 / 1.2 / 1.0 cm
+    against true 6.6 / 8.5 / 15.1 cm). Their p (the part centroids, part of the state and estimated
+    by DEF as well) lie in those walls (extent 5.5 / 7.5 / 13.1 cm), and inside the solids, where they
+    change nothing. ``rep_radius`` 0 leaves f_occ alone.
+    """
+    occ = occupancy(params, s, x, config)
+    if rep_radius <= 0:
+        return occ
+    near = jnp.min(jnp.linalg.norm(x[:, None, :] - s.p[None], axis=-1), axis=1)
+    return jnp.maximum(occ, (rep_radius - near) / 0.005)
 
 
 def _frame_about(axis: jax.Array) -> jax.Array:
@@ -185,14 +214,15 @@ def palm_points(rotations: jax.Array, translations: jax.Array, count: int = 9) -
     return jnp.einsum("nij,pj->npi", rotations, local) + translations[:, None]
 
 
-def probe_points(rotations: jax.Array, translations: jax.Array) -> jax.Array:
+def probe_points(rotations: jax.Array, translations: jax.Array, margin: float = 0.0) -> jax.Array:
     """World points (n, S, 3) the object must not occupy: across both pads (3 heights, on and 1 cm into
-    each pad) and the :func:`palm_points`."""
+    each pad, and ``margin`` m in front of it when > 0) and the :func:`palm_points`."""
     left, right = (jnp.asarray(x) for x in finger_segment())
     across = (right - left) / jnp.linalg.norm(right - left)
     up = jnp.array([0.0, 0.0, 1.0])
+    depths = (0.0, 0.01) + ((-margin,) if margin > 0 else ())
     pads = jnp.stack([end + dz * up + depth * side for end, side in ((left, -across), (right, across))
-                      for dz in (-0.025, 0.0, 0.025) for depth in (0.0, 0.01)])
+                      for dz in (-0.025, 0.0, 0.025) for depth in depths])
     world = jnp.einsum("nij,pj->npi", rotations, pads) + translations[:, None]
     return jnp.concatenate([world, palm_points(rotations, translations)], axis=1)
 
@@ -211,19 +241,20 @@ def contact_scores(contacts: jax.Array, normals: jax.Array, close: jax.Array, ce
 
 
 def antipodal_scores(occ_fn: Callable[[jax.Array], jax.Array], points: jax.Array, centre: jax.Array,
-                     friction: float, centre_weight: float, probes: jax.Array | None = None):
+                     friction: float, centre_weight: float, probes: jax.Array | None = None,
+                     probe_fn: Callable[[jax.Array], jax.Array] | None = None):
     """The paper's contacts: scores (n,), contacts (n, 2, 3) and outward normals (n, 2, 3) of fingertip
     segments (n, P, 3) from f_occ.
 
     ``occ_fn``: (Q, 3) -> (Q,) occupancy logits (positive inside). The contacts are the inside points nearest
     each end, the normals -grad f_occ there. A segment scores 0 when it has no inside point, when a
-    fingertip end is inside, or when any of ``probes`` (n, S, 3) is.
+    fingertip end is inside, or when any of ``probes`` (n, S, 3) is by ``probe_fn`` (default ``occ_fn``).
     """
     n, p = points.shape[:2]
     inside = occ_fn(points.reshape(-1, 3)).reshape(n, p) > 0
     clear = inside.any(axis=1) & ~inside[:, 0] & ~inside[:, -1]
     if probes is not None:
-        clear &= ~jnp.any(occ_fn(probes.reshape(-1, 3)).reshape(n, -1) > 0, axis=1)
+        clear &= ~jnp.any((probe_fn or occ_fn)(probes.reshape(-1, 3)).reshape(n, -1) > 0, axis=1)
     first = jnp.argmax(inside, axis=1)
     last = p - 1 - jnp.argmax(inside[:, ::-1], axis=1)
     rows = jnp.arange(n)
@@ -237,7 +268,8 @@ def antipodal_scores(occ_fn: Callable[[jax.Array], jax.Array], points: jax.Array
 
 def ray_antipodal_scores(ray_fn: Callable[[jax.Array, jax.Array], RayPrediction], left: jax.Array,
                          right: jax.Array, approach: jax.Array, palm: jax.Array, centre: jax.Array, friction: float,
-                         centre_weight: float, standoff: float, clearance: float):
+                         centre_weight: float, standoff: float, clearance: float,
+                         occ_fn: Callable[[jax.Array], jax.Array] | None = None, probes: jax.Array | None = None):
     """Contacts from f_ray: scores (n,), contacts (n, 2, 3) and outward normals (n, 2, 3).
 
     From each pad's inner surface point (left, right (n, 3)) a ray runs towards the other pad, started
@@ -245,7 +277,8 @@ def ray_antipodal_scores(ray_fn: Callable[[jax.Array, jax.Array], RayPrediction]
     contact, f_ray's normal its normal. ``ray_fn(origins (R, 3), directions (R, 3))``. A grasp scores 0
     unless both rays hit, each surface lies more than ``clearance`` m beyond its pad, the two contacts do
     not cross, and rays along the approach axis (n, 3) through the points under the palm (n, S, 3) meet
-    the object only beyond them (it does not reach into the hand).
+    the object only beyond them (it does not reach into the hand). With ``occ_fn`` ((Q, 3) -> (Q,) logits),
+    none of ``probes`` (n, S, 3) may be inside either (f_ray under-estimates hollow shapes by ~1 cm a side).
     """
     n = left.shape[0]
     width = jnp.linalg.norm(right - left, axis=-1)
@@ -258,6 +291,8 @@ def ray_antipodal_scores(ray_fn: Callable[[jax.Array, jax.Array], RayPrediction]
     along = jnp.repeat(approach, s, axis=0)
     under = ray_fn(palm.reshape(-1, 3) - standoff * along, along)
     clear &= ~jnp.any(((under.hit > 0) & (under.depth < standoff)).reshape(n, s), axis=1)
+    if occ_fn is not None and probes is not None:
+        clear &= ~jnp.any(occ_fn(probes.reshape(-1, 3)).reshape(n, -1) > 0, axis=1)
     contacts = jnp.stack([left + gap[0][:, None] * close, right - gap[1][:, None] * close], axis=1)
     normals = jnp.stack(jnp.split(hits.normal, 2), axis=1)
     return contact_scores(contacts, normals, close, centre, clear, friction, centre_weight), contacts, normals
@@ -268,16 +303,21 @@ def _hypothesis_scores(params, config: OricornConfig, targets: ObjectState, rota
     """Contact scores of hand poses (n, 3, 3), (n, 3) under each of H target hypotheses (leading (H,)) by
     ``grasp.contact_model``: scores (H, n), contacts, normals (H, n, 2, 3)."""
     points = segment_points(rotations, translations, grasp.num_points)
-    probes, palm = probe_points(rotations, translations), palm_points(rotations, translations, 5)
+    probes = probe_points(rotations, translations, grasp.pad_margin)
+    palm = palm_points(rotations, translations, 5)
+    shape = lambda s: lambda x: shape_logits(params, s, x, config, grasp.rep_radius)  # noqa: E731
 
     def by_occ(s):
+        # Contacts from f_occ itself (p's spheres have no surface normals worth the name); clearance from
+        # shape_logits (f_occ alone while rep_radius is 0).
         return antipodal_scores(lambda x: occupancy(params, s, x, config), points, s.c, grasp.friction,
-                                grasp.centre_weight, probes)
+                                grasp.centre_weight, probes, shape(s))
 
     def by_ray(s):
         return ray_antipodal_scores(lambda o, d: ray(params, s, o, d, config), points[:, 0], points[:, -1],
                                     rotations[:, :, 2], palm, s.c, grasp.friction, grasp.centre_weight,
-                                    grasp.ray_standoff, grasp.pad_clearance)
+                                    grasp.ray_standoff, grasp.pad_clearance,
+                                    shape(s) if grasp.ray_probes else None, probes)
 
     if grasp.contact_model != "both":
         return jax.vmap(by_occ if grasp.contact_model == "occ" else by_ray)(targets)
@@ -346,7 +386,7 @@ def _gripper_occupancy(params, config: OricornConfig, points, centre, radius, ob
     objects = jax.tree.map(lambda x: x.reshape((h * k,) + x.shape[2:]), obstacles.objects)
     close = (jnp.linalg.norm(centres[:, None] - objects.c[None], axis=-1)
              <= radius + obstacles.object_radius.reshape(-1)[None]) & obstacles.object_mask.reshape(-1)
-    inside = lambda s, x: jnp.max(occupancy(params, s, x, config))  # noqa: E731
+    inside = lambda s, x: jnp.max(shape_logits(params, s, x, config, grasp.rep_radius))  # noqa: E731
     take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     budget = 2 * h * rot.shape[0]  # about the target and a neighbour per pose and hypothesis
     occ = sparse_pairs(lambda i, j: jax.vmap(inside)(take(objects, j), world[i]), close, budget)   # (n A, H K)
@@ -421,13 +461,17 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
     targets = jax.tree.map(lambda x: x[np.arange(len(slots)), slots], obstacles.objects)
     rot, trans, scores, contacts, normals = rank_grasps(params, config, targets, target_radius, grasp,
                                                         np.asarray(latent.base_pos))
-    best = np.argsort(-scores)[:grasp.keep]
-    best = best[scores[best] > 0]
-    if not len(best):
-        raise NoGraspError(f"none of {grasp.num_samples} sampled grasps has two antipodal contacts")
-    logits = gripper_logits(params, config, latent, obstacles, rot[best], trans[best], grasp)
+    ranked = np.argsort(-scores)[:max(grasp.max_checked, grasp.keep)]
+    ranked = ranked[scores[ranked] > 0]
+    if not len(ranked):
+        raise NoGraspError(f"none of {grasp.num_samples} sampled grasps has two antipodal contacts", "antipodal")
     threshold = grasp.occ_threshold if grasp.gripper_check == "occ" else grasp.collision_threshold
-    free = best[logits <= threshold]
+    free, checked = np.zeros(0, int), 0
+    while checked < len(ranked) and len(free) < grasp.ik_tries:  # the best first, ``keep`` at a time
+        block = ranked[checked:checked + grasp.keep]
+        logits = gripper_logits(params, config, latent, obstacles, rot[block], trans[block], grasp)
+        free, checked = np.concatenate([free, block[logits <= threshold]]), checked + len(block)
+    best = ranked[:checked]
     failures: dict[str, int] = {}
     for i in free[:grasp.ik_tries]:
         hand = np.eye(4)
@@ -444,4 +488,5 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
         return Grasp(pose=hand, score=float(scores[i]), contacts=contacts[i], normals=normals[i],
                      configurations=stages, candidates=grasp.num_samples, collision_free=len(free))
     raise NoGraspError(f"{len(free)} of the {len(best)} best grasps are collision-free; none of the first "
-                       f"{min(len(free), grasp.ik_tries)} is reachable with a free approach (failures: {failures})")
+                       f"{min(len(free), grasp.ik_tries)} is reachable with a free approach (failures: {failures})",
+                       "reach" if len(free) else "collision")

@@ -75,10 +75,11 @@ class PandaIK:
         angle = float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1.0, 1.0)))
         return float(np.linalg.norm(now[:3, 3] - target[:3, 3])), angle
 
-    def _attempt(self, target: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, float, float]:
+    def _attempt(self, target: np.ndarray, seed: np.ndarray,
+                 orientation: bool = True) -> tuple[np.ndarray, float, float]:
         cfg = self.config
         self.configuration.update(self._full(seed))
-        task = mink.FrameTask(*self.frame, position_cost=1.0, orientation_cost=1.0)
+        task = mink.FrameTask(*self.frame, position_cost=1.0, orientation_cost=1.0 if orientation else 0.0)
         task.set_target(mink.SE3.from_matrix(target))
         posture = mink.PostureTask(self.model, cost=cfg.posture_cost)
         posture.set_target(self._full(seed))
@@ -87,12 +88,15 @@ class PandaIK:
                                      limits=self.limits)
             self.configuration.integrate_inplace(velocity, cfg.dt)
             pos_err, rot_err = self.errors(target)
+            rot_err = rot_err if orientation else 0.0
             if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
                 break
         return self.configuration.q[:7].copy(), pos_err, rot_err
 
-    def solve(self, target, q_init, stage: str = "target", restarts: int | None = None) -> np.ndarray:
-        """Arm joints (7,) within the joint limits putting the frame at ``target`` (4, 4).
+    def solve(self, target, q_init, stage: str = "target", restarts: int | None = None,
+              orientation: bool = True) -> np.ndarray:
+        """Arm joints (7,) within the joint limits putting the frame at ``target`` (4, 4) (with ``orientation``
+        False only at its position, any orientation).
 
         Raises IKError (naming ``stage``) when neither the seed ``q_init`` (7,) nor the ``restarts`` (default
         the config's) perturbed seeds reach it.
@@ -107,7 +111,7 @@ class PandaIK:
         restarts = cfg.restarts if restarts is None else restarts
         for attempt in range(restarts + 1):
             start = seed if attempt == 0 else np.clip(seed + self._rng.normal(0, cfg.restart_noise, 7), lo, hi)
-            q, pos_err, rot_err = self._attempt(target, start)
+            q, pos_err, rot_err = self._attempt(target, start, orientation)
             if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
                 if np.any(q < lo - 1e-6) or np.any(q > hi + 1e-6):
                     raise IKError(f"{stage}: solution leaves the joint limits")  # mink's limits forbid this
@@ -128,14 +132,20 @@ def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.1
     """Pre-grasp (backed off ``approach`` m along the gripper's -z), grasp, lift (``lift`` m up in the world).
 
     Returns {"pregrasp", "grasp", "lift"} -> (7,); raises IKError naming the first unreachable stage.
-    ``restarts``: of each stage's solve (default the IK config's).
+    ``restarts``: of each stage's solve (default the IK config's). A lift the hand cannot reach in the grasp's
+    orientation (a tilted grasp lifted 55 cm is often out of the Panda's reach) is solved for its position
+    alone, from the grasp configuration: the held object may turn, the fingers keep it.
     """
     grasp_pose = np.asarray(grasp_pose, np.float64)
     pre = _shift(grasp_pose, -approach * grasp_pose[:3, 2])
     q_pre = ik.solve(pre, q_start, "pregrasp", restarts)
     q_grasp = ik.solve(grasp_pose, q_pre, "grasp", restarts)
-    return {"pregrasp": q_pre, "grasp": q_grasp,
-            "lift": ik.solve(_shift(grasp_pose, (0, 0, lift)), q_grasp, "lift", restarts)}
+    lifted = _shift(grasp_pose, (0, 0, lift))
+    try:
+        q_lift = ik.solve(lifted, q_grasp, "lift", restarts)
+    except IKError:
+        q_lift = ik.solve(lifted, q_grasp, "lift", restarts, orientation=False)
+    return {"pregrasp": q_pre, "grasp": q_grasp, "lift": q_lift}
 
 
 def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10, restarts: int | None = None) -> dict:
