@@ -48,7 +48,7 @@ from defcorn_agent.planning.ik import PandaIK, place_configurations
 from defcorn_agent.planning.latent_robot import build_latent_robot, in_hand_frame, with_attached
 from defcorn_agent.planning.motion import MotionConfig, MotionPlan, interpolate, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
-from defcorn_agent.planning.place import PlaceConfig, PlacementCandidate, plan_placements
+from defcorn_agent.planning.place import PlaceConfig, PlacementCandidate, plan_placements, reach_order
 from defcorn_agent.planning.scene import scene_obstacles, support_height
 from defcorn_env import conventions as C
 from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
@@ -307,16 +307,22 @@ class DefCornAgent:
         candidates = plan_placements(self.params, self.oricorn_config, held, radius(plan.target_slots), goal,
                                      radius(plan.goal_slots), plan.command.relation,
                                      support_height(obs[C.OBS_BOXES], np.asarray(goal.c[0])), others, FORWARD,
-                                     cfg.place)
+                                     cfg.place, goal_slots=plan.goal_slots)
         carrying = self._carry_checker(plan, latent, others)
-        for candidate in candidates[:cfg.place_tries]:
+        onto = plan.command.relation in ("up", "inside")
+        if onto:  # f_col of the held object against the goal is uninformative there (planning.place): the arm
+            # is checked against everything, the held object against everything but the goal
+            carrying = self._carry_checker(plan, latent, others.without(plan.goal_slots))
+            arm = self._checker(with_attached(latent), others)
+        for candidate in reach_order(candidates)[:cfg.place_tries]:
             try:
                 stages = place_configurations(ik, candidate.hand_pose(plan.grasp.pose), plan.grasp.configurations["lift"],
                                               cfg.approach, cfg.ik_restarts)
             except PlanningError:
                 continue
             # The place pose itself is certified by plan_placements; the descent to it must be free.
-            if carrying(interpolate(stages["preplace"], stages["place"], cfg.grasp.resolution)[:-1]).any():
+            descent = interpolate(stages["preplace"], stages["place"], cfg.grasp.resolution)[:-1]
+            if carrying(descent).any() or (onto and arm(descent).any()):
                 continue
             plan.placement, plan.place_configurations = candidate, stages
             return

@@ -105,3 +105,40 @@ def test_placements_hold_on_the_true_geometry():
     print(f"placements satisfying the relation on the true meshes: {np.mean(outcomes):.2f} of {len(outcomes)}; "
           f"goal extent error max {np.max(extent_errors) * 1000:.1f} mm")
     assert np.mean(outcomes) >= 0.6
+
+
+def test_lateral_candidates_cover_the_predicates_cone():
+    """Candidates must reach strays and gaps an object right beside the goal leaves free (seed 13 of the
+    pickplace eval: a camera directly behind the goal can blocked every candidate within 0.3 x along)."""
+    goal = _box([0.5, 0.0], [0.03, 0.03, 0.06], 0.7)
+    held_ext = np.full((1, 6), 0.03)
+    _, centroids, _ = sample_candidates("behind", held_ext, goal, 0.7, FORWARD, PlaceConfig(), np.random.default_rng(0))
+    along, perp = centroids[:, 0] - 0.5, np.abs(centroids[:, 1])
+    assert (perp > 0.6 * along).mean() > 0.1 and (along - 0.06 > 0.09).mean() > 0.1
+
+
+def test_inside_candidates_fit_the_opening_above_the_floor():
+    from defcorn_agent.planning.place import fits_opening
+    goal = _box([0.5, 0.0], [0.045, 0.045, 0.05], 0.7)
+    held = lambda x, r: Placement(np.array([x - r, -r, 0.72]), np.array([x + r, r, 0.8]), np.array([x, 0, 0.76]), "can")  # noqa: E731
+    assert fits_opening(held(0.5, 0.029), goal, 0.006) and not fits_opening(held(0.515, 0.029), goal, 0.006)
+    assert not fits_opening(held(0.5, 0.042), goal, 0.006)
+    _, centroids, ext = sample_candidates("inside", np.full((1, 6), 0.029), goal, 0.7, FORWARD, PlaceConfig(),
+                                          np.random.default_rng(0))
+    assert np.all(centroids[:, 2] - ext[:, 5] >= 0.7 + PlaceConfig.inside_floor - 1e-9)
+
+
+def test_reach_order_tries_small_turns_first():
+    from defcorn_agent.planning.place import reach_order, turn
+
+    def cand(yaw, margin):
+        m = np.eye(4)
+        m[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        return PlacementCandidate(m, margin)
+    # best first by margin: the turned ones are safest, as in seeds 4 and 5 of the pickplace eval
+    candidates = [cand(np.pi, 3.0), cand(np.pi, 2.9), cand(np.pi / 2, 2.8), cand(-np.pi / 2, 2.7), cand(0.0, 1.0),
+                  cand(0.0, 0.9), cand(np.pi / 4, 0.5)]
+    order = reach_order(candidates)
+    assert sorted(id(c) for c in order) == sorted(id(c) for c in candidates)
+    assert [round(np.degrees(turn(c))) for c in order[:3]] == [0, 0, 45]
+    assert order[0].margin == 1.0 and abs(turn(order[-1])) == np.pi

@@ -3,11 +3,18 @@
 Extents come from f_plane: the object reaches the half-space {(x - c) . d > h} for h below its
 support value along d, so a sweep of h finds the extent along each world axis (an AABB, the union
 over hypotheses). Candidate poses -- the held object turned about its centroid by a yaw and moved --
-are drawn where the relation wants them (beside the goal at a small gap, on its top, or dropped
+are drawn where the relation wants them (beside the goal at a gap, on its top, or dropped
 into its opening), kept when the relation holds on the estimated boxes (the task's own predicate)
 and when the moved state ``transform``-ed there is free of every other object (f_col) and of the
 static solids (f_plane), in every hypothesis. The hand follows the object rigidly:
 ``candidate.hand_pose(grasp_hand)`` gives the place pose for IK.
+
+For "up" and "inside" the goal itself is left out of the f_col check: the shipped f_col is
+conservative by about 3 cm above a goal's top (a bottle 2 cm above a camera: logit +0.6) and calls
+every pose inside an opening a collision (a can centred in a mug with 4 mm of true clearance:
++1.7 to +13), so no placement the predicate accepts would pass. The pose relative to the goal is
+certified from its f_plane box instead: resting on its top, or a footprint inside the opening
+(``inside_wall``) above its floor (``inside_floor``).
 """
 from __future__ import annotations
 
@@ -35,10 +42,15 @@ class PlaceConfig:
 
     num_candidates: int = 256
     num_yaws: int = 8  # yaws of the held object, uniform in [-pi, pi)
-    gap: tuple[float, float] = (0.02, 0.07)  # lateral clearance between footprints
-    perp_ratio: float = 0.3  # lateral candidates stray across the relation direction by up to this x along
-    drop: float = 0.005  # release height above the support (or the goal's top / floor)
+    # Lateral clearance between footprints and the stray across the relation direction (x along): the
+    # predicate allows gaps up to 0.15 and strays up to 1.0 x along; an object just beside the goal often
+    # fills a narrower region (seed 13: a camera right behind the goal can).
+    gap: tuple[float, float] = (0.02, 0.12)
+    perp_ratio: float = 0.8
+    drop: float = 0.005  # release height above the support (or the goal's top)
     inside_levels: int = 6  # release heights tried inside the goal, from its floor to just below its rim
+    inside_floor: float = 0.012  # lowest release inside, above the goal's outer bottom (its floor's thickness)
+    inside_wall: float = 0.006  # held footprint kept this far inside the goal's outer footprint (its wall)
     extent_steps: int = 48
     collision_threshold: float = 0.0
     seed: int = 0
@@ -102,7 +114,7 @@ def sample_candidates(relation: str, held_ext: np.ndarray, goal: Placement, supp
         if relation == "up":
             bottom = np.full(n, goal.top + place.drop)
         else:
-            levels = np.linspace(goal.bottom + place.drop, goal.top - place.drop, place.inside_levels)
+            levels = np.linspace(goal.bottom + place.inside_floor, goal.top - place.drop, place.inside_levels)
             bottom = levels[rng.integers(len(levels), size=n)]
     else:
         d = relation_direction(relation, np.asarray(forward, np.float64))
@@ -115,13 +127,31 @@ def sample_candidates(relation: str, held_ext: np.ndarray, goal: Placement, supp
     return k, np.concatenate([xy, (bottom + ext[:, 5])[:, None]], axis=1), ext
 
 
+def fits_opening(held: Placement, goal: Placement, wall: float) -> bool:
+    """Whether ``held``'s footprint (its box's, about its centroid) lies within ``goal``'s inner footprint: the
+    goal's ellipse inscribed in its box, shrunk by ``wall`` (the min half-axis skips a mug's handle)."""
+    inner = float(np.min(goal.half_xy)) - wall
+    reach = float(np.max(np.abs(np.concatenate([held.aabb_min[:2], held.aabb_max[:2]]) - np.tile(held.centroid[:2], 2))))
+    return bool(np.linalg.norm(held.centroid[:2] - goal.centroid[:2]) + reach <= inner)
+
+
+def goal_slots_of(obstacles: Obstacles, goal: ObjectState) -> np.ndarray:
+    """(H,) the obstacle slot of each hypothesis whose centroid is the goal's (the nearest kept one)."""
+    c = np.asarray(obstacles.objects.c)                                            # (H, K, 3)
+    dist = np.linalg.norm(c - np.asarray(goal.c)[:, None], axis=-1)
+    return np.argmin(np.where(np.asarray(obstacles.object_mask), dist, np.inf), axis=1)
+
+
 def plan_placements(params, config: OricornConfig, held: ObjectState, held_radius: float, goal: ObjectState,
                     goal_radius: float, relation: str, support_height: float, obstacles: Obstacles,
-                    forward=(1.0, 0.0), place: PlaceConfig | None = None) -> list[PlacementCandidate]:
+                    forward=(1.0, 0.0), place: PlaceConfig | None = None,
+                    goal_slots=None) -> list[PlacementCandidate]:
     """Collision-free placements of ``held`` (hypotheses (H,)) in ``relation`` to ``goal`` (H,), best first.
 
     ``obstacles``: every object except the held one (the goal among them) and the static solids;
-    ``support_height``: the z of the surface the goal stands on. Raises NoPlacementError.
+    ``support_height``: the z of the surface the goal stands on; ``goal_slots`` (H,): the goal's slot in
+    ``obstacles`` (None: the slot at the goal's centroid), left out of f_col for "up" / "inside" (module
+    docstring). Raises NoPlacementError.
     """
     place = place or PlaceConfig()
     if relation not in RELATIONS:
@@ -148,8 +178,12 @@ def plan_placements(params, config: OricornConfig, held: ObjectState, held_radiu
 
     k, centroids, ext = sample_candidates(relation, held_ext, goal_box, support_height, forward, place, rng)
     holds = np.array([relation_holds(relation, _placement(c, e), goal_box, forward) for c, e in zip(centroids, ext)])
+    if relation == "inside":
+        holds &= [fits_opening(_placement(c, e), goal_box, place.inside_wall) for c, e in zip(centroids, ext)]
     if not holds.any():
         raise NoPlacementError(f"no sampled pose satisfies {relation!r} on the estimated extents")
+    if relation in ("up", "inside"):
+        obstacles = obstacles.without(goal_slots_of(obstacles, goal) if goal_slots is None else goal_slots)
 
     keep = np.flatnonzero(holds)
     motions = np.tile(np.eye(4), (len(keep), 1, 1))
@@ -176,3 +210,24 @@ def _placement_logits(params, config: OricornConfig, moved: ObjectState, radius,
     budget = int(np.ceil(0.5 * n * h * obstacles.object_mask.size))
     col, pln = pair_logits(params, config, obstacles, flat, *sphere_bounds(flat, radius), budget)
     return jnp.max(worst_logit(col, pln).reshape(n, h), axis=-1)
+
+
+def turn(candidate: PlacementCandidate) -> float:
+    """The candidate's yaw (radians, in (-pi, pi]): how far it turns the held object, and the hand, about z."""
+    return float(np.arctan2(candidate.motion[1, 0], candidate.motion[0, 0]))
+
+
+def reach_order(candidates: list[PlacementCandidate], yaw_step: float = np.pi / 4) -> list[PlacementCandidate]:
+    """``candidates`` (best first) in the order to try them for IK: the k-th best of a yaw goes at k plus its
+    turn in ``yaw_step``s, ties to the smaller turn, then the larger margin. The hand reached the grasp at
+    turn 0; a side grasp turned by 90 or 180 degrees points the hand sideways or back at the robot, and the
+    safest candidates often share one such yaw (seeds 4 and 5: 26 of 26 tried at 90 to 180 degrees missed
+    IK or the descent, while the turn-0 ones were never reached)."""
+    turns = np.array([abs(turn(c)) for c in candidates])
+    steps = np.round(turns / yaw_step)
+    rank = np.zeros(len(candidates))
+    for s in np.unique(steps):
+        members = np.flatnonzero(steps == s)
+        rank[members] = np.argsort(np.argsort([-candidates[i].margin for i in members], kind="stable"))
+    order = np.lexsort((-np.array([c.margin for c in candidates]), steps, rank + steps))
+    return [candidates[i] for i in order]
