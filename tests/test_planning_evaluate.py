@@ -11,6 +11,7 @@ from defcorn_agent.oricorn.model import init_params
 from defcorn_agent.planning.evaluate import PAPER, add_arguments, evaluate_grasp, evaluate_motion
 from defcorn_agent.planning.grasp import GraspConfig
 from defcorn_agent.planning.motion import MotionConfig
+from defcorn_env.objects.spec import CATEGORIES
 
 CONFIG = small_config()
 
@@ -38,6 +39,8 @@ def test_grasp_benchmark_records_failures_by_kind(params):
     row = out["oracle"]
     assert row["scenes"] == 1 and row["success"] in (0.0, 1.0)
     assert row["success"] == 1.0 or sum(row["failures"].values()) == 1
+    (category, (successes, scenes)), = row["by_category"].items()
+    assert scenes == 1 and successes == row["success"] and category in CATEGORIES
     assert out["grasp_config"]["lift"] >= 0.5
 
 

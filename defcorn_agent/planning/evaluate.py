@@ -102,6 +102,10 @@ def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
         if r.get("failure"):
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     out["failures"] = failures
+    categories = sorted({r["category"] for r in rows if "category" in r})
+    if categories:  # grasp: successes / scenes by the target's category
+        out["by_category"] = {c: [sum(r["success"] for r in rows if r.get("category") == c),
+                                  sum(r.get("category") == c for r in rows)] for c in categories}
     return out
 
 
@@ -162,7 +166,7 @@ def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int 
 
 def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConfig, motion: MotionConfig,
                threshold: float, obs: dict) -> dict:
-    row = {"perception_s": scene.seconds}
+    row = {"perception_s": scene.seconds, "category": env.scene.objects[env.command.target_index].object.category}
     # The target is, in each hypothesis, the kept state nearest to the given target position (the paper's rule).
     dist = np.where(scene.mask, np.linalg.norm(np.asarray(scene.states.c) - obs[OBS_TARGET_POSITION], axis=-1), np.inf)
     k = np.argmin(dist, axis=1)                                                            # (H,)
