@@ -1,4 +1,5 @@
 """oriCORN pre-training driver: resumes from its checkpoint, exports weights, evaluates them."""
+import dataclasses
 import json
 
 import jax
@@ -15,12 +16,13 @@ from defcorn_agent.oricorn.weights import export_weights, load_weights
 TINY = PretrainConfig(batch_size=4, log_every=1, eval_every=100, eval_pairs=4, eval_split="train", shapes_per_category=1,
                       pair_overrides=(("num_surface_points", 64), ("num_occ_queries", 16), ("num_rays", 8),
                                       ("num_planes", 4)))
+MODEL = dataclasses.replace(small_config(), enc_blocks=1, mlp_depth=1)  # compiles faster
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("oricorn")
-    first = pretrain(workdir, minutes=5, max_steps=2, config=TINY, model_config=small_config(), progress=False)
+    first = pretrain(workdir, minutes=5, max_steps=2, config=TINY, model_config=MODEL, progress=False)
     return workdir, first
 
 
@@ -35,7 +37,7 @@ def test_run_stops_at_max_steps_and_logs(trained):
 
 def test_second_run_resumes_from_the_checkpoint(trained):
     workdir, _ = trained
-    second = pretrain(workdir, minutes=5, max_steps=3, config=TINY, model_config=small_config(), progress=False)
+    second = pretrain(workdir, minutes=5, max_steps=3, config=TINY, model_config=MODEL, progress=False)
     assert second["step"] == 3 and second["steps_this_run"] == 1
     with pytest.raises(CheckpointError, match="another model config"):
         pretrain(workdir, minutes=5, max_steps=4, config=TINY, model_config=default_config(), progress=False)
@@ -45,7 +47,7 @@ def test_exported_weights_load_and_evaluate(trained, tmp_path, capsys):
     workdir, _ = trained
     out = export_weights(workdir / "checkpoint", tmp_path / "weights")
     params, config, meta = load_weights(out)
-    assert config == small_config() and meta["step"] >= 2
+    assert config == MODEL and meta["step"] >= 2
     assert jax.tree.structure(params) == jax.tree.structure(load_weights(out)[0])
     assert cli.eval_main(["oricorn", "--weights", str(out), "--pairs", "4", "--split", "train", "--shapes-per-category", "1",
                           "--out", str(tmp_path / "eval.json")]) == 0
