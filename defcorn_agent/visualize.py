@@ -35,6 +35,21 @@ def image_axes(ax, image: np.ndarray, title: str | None = None, fontsize: int = 
         ax.set_title(title, fontsize=fontsize)
 
 
+def save_image_figure(fig, out, height: int, width: int, dpi: int = 120):
+    """Frame every axis of ``fig`` to an H x W pixel grid without axis lines, write ``fig`` to ``out`` (its
+    folder made) and close it; returns ``out``."""
+    import matplotlib.pyplot as plt
+
+    for ax in fig.axes:
+        ax.set_xlim(0, width)
+        ax.set_ylim(height, 0)
+        ax.axis("off")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
 def trace(ax, points, intrinsics, extrinsics, **style) -> None:
     """Plot world points (P, 3) in front of the camera as a line / markers with matplotlib ``style``."""
     uv, depth = project(np.asarray(points, np.float64).reshape(-1, 3), intrinsics, extrinsics)

@@ -29,7 +29,7 @@ from defcorn_agent.estimator.train import load_estimator  # noqa: E402
 from defcorn_agent.oricorn import config as oricorn_configs  # noqa: E402
 from defcorn_agent.oricorn.model import init_params  # noqa: E402
 from defcorn_agent.oricorn.weights import load_weights  # noqa: E402
-from defcorn_agent.visualize import draw_states, foregrounds, slot_colours  # noqa: E402
+from defcorn_agent.visualize import draw_states, foregrounds, save_image_figure, slot_colours  # noqa: E402
 from defcorn_env.datagen.scenes import default_scene_config, generate_scene_record  # noqa: E402
 
 
@@ -81,16 +81,9 @@ def main(argv: list[str] | None = None) -> Path:
             ax.imshow(np.asarray(masks[b, v]), cmap="magma", alpha=0.45, vmin=0, vmax=1)
             draw_states(ax, jax.tree.map(lambda x: x[b], result.states), result.keep[b], intr[v], extr[v], colours)
             ax.set_title(f"sample {b}: {int(result.keep[b].sum())} objects", fontsize=7)
-    for ax in axes.ravel():
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.axis("off")
     label = "UNTRAINED random networks (smoke run)" if args.untrained else f"weights {args.estimator}"
     fig.suptitle(f"DEF estimate, scene seed {args.seed} ({args.split} split), {label}", fontsize=8)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return args.out
+    return save_image_figure(fig, args.out, h, w, dpi=120)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ from defcorn_agent.planning.ik import PandaIK  # noqa: E402
 from defcorn_agent.planning.latent_robot import build_latent_robot  # noqa: E402
 from defcorn_agent.planning.motion import plan_motion  # noqa: E402
 from defcorn_agent.planning.scene import oracle_states, split_boxes, true_objects  # noqa: E402
-from defcorn_agent.visualize import draw_grasp, draw_path  # noqa: E402
+from defcorn_agent.visualize import draw_grasp, draw_path, save_image_figure  # noqa: E402
 from defcorn_env import robot  # noqa: E402
 from defcorn_env.render import SceneRenderer  # noqa: E402
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION  # noqa: E402
@@ -142,14 +142,7 @@ def main(argv: list[str] | None = None) -> Path:
     caption = motion_row([fig.add_subplot(grid[0, i]) for i in range(args.frames)], params, config, args)
     fig.suptitle(caption, fontsize=8)
     grasp_row(fig.add_subplot(grid[1, :]), params, config, args)
-    for ax in fig.axes:
-        ax.set_xlim(0, W)
-        ax.set_ylim(H, 0)
-        ax.axis("off")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=130, bbox_inches="tight")
-    plt.close(fig)
-    return args.out
+    return save_image_figure(fig, args.out, H, W, dpi=130)
 
 
 if __name__ == "__main__":

@@ -34,3 +34,15 @@ def small_agent_config():
                        motion=MotionConfig(max_iters=100, max_seconds=5.0, shortcut_rounds=1), check_chunks=(32,),
                        grounding=GroundingConfig(stride=2),
                        perception=PerceptionConfig(num_samples=2, hypotheses=2, refine_steps=0))
+
+
+@pytest.fixture(scope="module")
+def agent_env():
+    """The small PickPlace-v0 table env the agent tests run on: 2 views of 48 x 84 (the unwrapped env)."""
+    import gymnasium as gym
+
+    import defcorn_env  # noqa: F401  (registers the tasks)
+
+    env = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=84, scene_kind="table").unwrapped
+    yield env
+    env.close()

@@ -4,7 +4,6 @@ import dataclasses
 
 from defcorn_agent.agent import DefCornAgent, STAGES, hold_action  # first: loads open_clip (torch)
 
-import gymnasium as gym
 import jax
 import numpy as np
 import pytest
@@ -37,28 +36,21 @@ def agent(estimator_weights, small_agent_config):
     return DefCornAgent(dataclasses.replace(small_agent_config, estimator_weights=estimator_weights))
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=84, scene_kind="table").unwrapped
-    yield e
-    e.close()
-
-
-def test_acts_on_the_observation_alone(agent, env):
-    obs, _ = env.reset(seed=6, options={"template": "fetch"})  # the info is withheld from the agent
+def test_acts_on_the_observation_alone(agent, agent_env):
+    obs, _ = agent_env.reset(seed=6, options={"template": "fetch"})  # the info is withheld from the agent
     agent.reset()
     action = agent.act(obs)
-    assert env.action_space.contains({"path": np.pad(action["path"], ((0, 64 - len(action["path"])), (0, 0)),
+    assert agent_env.action_space.contains({"path": np.pad(action["path"], ((0, 64 - len(action["path"])), (0, 0)),
                                                      mode="edge"), "gripper": action["gripper"]})
-    env.step(action)  # the env accepts it
+    agent_env.step(action)  # the env accepts it
     plan = agent.last_plan  # the zero estimator keeps no object: grounding fails, and the agent holds still
     assert plan.hypotheses.source == "estimator" and plan.hypotheses.states.c.shape[:2] == (2, 16)
     assert plan.times["estimation"] > 0 and plan.failure.startswith("grounding")
     np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
 
 
-def test_plan_reports_every_stage_with_oracle_states(agent, env):
-    obs, info = env.reset(seed=6, options={"template": "fetch"})
+def test_plan_reports_every_stage_with_oracle_states(agent, agent_env):
+    obs, info = agent_env.reset(seed=6, options={"template": "fetch"})
     hyp = oracle_hypotheses(agent.params, agent.oricorn_config, info["object_specs"], info["object_poses"])
     plan = agent.plan(obs, hyp)
     summary = plan.summary()
@@ -72,8 +64,8 @@ def test_plan_reports_every_stage_with_oracle_states(agent, env):
         assert plan.failure.split(":")[0] in STAGES
 
 
-def test_unknown_phrases_and_forms_are_clear_errors(agent, env):
-    obs, _ = env.reset(seed=6)
+def test_unknown_phrases_and_forms_are_clear_errors(agent, agent_env):
+    obs, _ = agent_env.reset(seed=6)
     with pytest.raises(UnknownPhraseError, match="elephant") as err:
         agent.plan({**obs, "command": "Fetch the purple elephant."})
     assert "mug" in str(err.value) and "--oracle" not in str(err.value)
@@ -86,8 +78,8 @@ def test_missing_estimator_weights_name_the_oracle_option(agent, tmp_path):
         DefPerception(tmp_path / "none", agent.params, agent.oricorn_config)
 
 
-def test_hold_action_stays_put(env):
-    obs, _ = env.reset(seed=6)
+def test_hold_action_stays_put(agent_env):
+    obs, _ = agent_env.reset(seed=6)
     action = hold_action(obs)
     np.testing.assert_allclose(action["path"][0], obs["qpos"][:7])
     assert action["gripper"] == 0 and action["path"].shape == (1, 7)

@@ -1,7 +1,6 @@
 """DefCornAgent reads and grounds every one of the eight command templates (oracle states, shipped CLIP)."""
 from defcorn_agent.agent import DefCornAgent  # first: loads open_clip (torch)
 
-import gymnasium as gym
 import pytest
 
 from defcorn_agent.perception import oracle_hypotheses
@@ -13,17 +12,10 @@ def agent(small_agent_config):
     return DefCornAgent(small_agent_config)  # the estimator is loaded only when used: not here
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=84, scene_kind="table").unwrapped
-    yield e
-    e.close()
-
-
-def test_every_template_parses_and_grounds(agent, env):
+def test_every_template_parses_and_grounds(agent, agent_env):
     correct = 0
     for template in TEMPLATES:
-        obs, info = next(found for seed in range(30) if (found := _reset(env, seed, template)) is not None)
+        obs, info = next(found for seed in range(30) if (found := _reset(agent_env, seed, template)) is not None)
         plan = agent.plan(obs, oracle_hypotheses(agent.params, agent.oricorn_config, info["object_specs"],
                                                  info["object_poses"]), until="grounding")
         command, g = info["command"], plan.grounding
