@@ -1,21 +1,7 @@
-"""Test-wide setup: offscreen rendering needs its GL backend chosen before mujoco is imported, and the
-test processes (the xdist workers and the children of test_parallel inherit this process's environment)
-share one JAX compilation cache for the session, so a program compiled in one is loaded by the others."""
+"""Test-wide setup: offscreen rendering needs its GL backend chosen before mujoco is imported."""
 import os
-import shutil
-import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="defcorn-test-jax-cache-")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-else:
-    _CACHE = None  # a worker, or a cache the caller chose
-
-
-def pytest_unconfigure(config):
-    if _CACHE is not None:  # only the process that made the folder removes it
-        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 import pytest  # noqa: E402
