@@ -41,7 +41,7 @@ def test_acts_on_the_observation_alone(agent, agent_env):
     agent.reset()
     action = agent.act(obs)
     assert agent_env.action_space.contains({"path": np.pad(action["path"], ((0, 64 - len(action["path"])), (0, 0)),
-                                                     mode="edge"), "gripper": action["gripper"]})
+                                                           mode="edge"), "gripper": action["gripper"]})
     agent_env.step(action)  # the env accepts it
     plan = agent.last_plan  # the zero estimator keeps no object: grounding fails, and the agent holds still
     assert plan.hypotheses.source == "estimator" and plan.hypotheses.states.c.shape[:2] == (2, 16)

@@ -106,10 +106,9 @@ def dense_size(model: "open_clip.CLIP", height: int, width: int) -> tuple[int, i
 
 
 def _check_dense(visual) -> None:
-    # open_clip 4 dropped the flag (always batch first); a ResNet tower has no transformer at all
-    batch_first = getattr(getattr(visual, "transformer", None), "batch_first", True)
     if not (isinstance(visual, VisionTransformer) and visual.attn_pool is None
-            and isinstance(visual.transformer.resblocks[-1], ResidualAttentionBlock) and batch_first):
+            and isinstance(visual.transformer.resblocks[-1], ResidualAttentionBlock)
+            and getattr(visual.transformer, "batch_first", True)):  # open_clip 4 dropped the flag: always batch first
         raise ClipUnsupportedError(f"dense features need an open_clip VisionTransformer with standard blocks and no "
                                    f"attentional pooling, got {type(visual).__name__}")
 
