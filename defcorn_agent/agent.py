@@ -179,7 +179,7 @@ class DefCornAgent:
         from defcorn_agent.oricorn.weights import load_weights
 
         self.config = config or AgentConfig()
-        self.params, self.oricorn_config, _ = load_weights(self.config.oricorn_weights)
+        self.params, self.oricorn_config, self.oricorn_meta = load_weights(self.config.oricorn_weights)
         self.clip = load_clip(self.config.clip)
         self.latent = build_latent_robot(self.params, self.oricorn_config)
         self._perception: DefPerception | None = None
@@ -193,7 +193,7 @@ class DefCornAgent:
         """DEF, loaded at first use (EstimatorWeightsError, naming ``--oracle``, if the weights are missing)."""
         if self._perception is None:
             self._perception = DefPerception(self.config.estimator_weights, self.params, self.oricorn_config,
-                                             self.config.perception)
+                                             self.config.perception, self.oricorn_meta["sha256"])
         return self._perception
 
     def reset(self) -> None:

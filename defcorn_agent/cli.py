@@ -58,6 +58,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
     p.add_argument("--object-chunk", type=int, default=None,
                    help="objects the pair generator labels at once (GPU: 256; memory ~ chunk * 17 MB)")
+    p.add_argument("--init-weights", type=Path, default=None,
+                   help="start from these oriCORN weights (e.g. assets/oricorn) instead of random ones")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
 
@@ -153,7 +155,7 @@ def _train_oricorn(args) -> dict:
                             if args.object_chunk else ())
     model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
     return pretrain(args.workdir, args.minutes, args.steps, config, model_config, data=args.data,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, init_weights=args.init_weights)
 
 
 def _estimation_eval_parser(sub) -> None:
@@ -180,10 +182,10 @@ def _eval_estimation(args) -> dict:
 
     if args.oracle == (args.weights is not None):
         raise SystemExit("defcorn-eval estimation: give exactly one of --weights and --oracle")
-    oricorn_params, oricorn_config, _ = load_weights(args.oricorn_weights)
+    oricorn_params, oricorn_config, oricorn_meta = load_weights(args.oricorn_weights)
     if args.oracle:
         return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes)
-    params, config, _ = load_estimator(args.weights)
+    params, config, _ = load_estimator(args.weights, oricorn_meta["sha256"])
     refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
                               args.refine_stride, args.refine_sets)
                  if args.refine_steps else None)

@@ -78,6 +78,11 @@ def test_missing_estimator_weights_name_the_oracle_option(agent, tmp_path):
         DefPerception(tmp_path / "none", agent.params, agent.oricorn_config)
 
 
+def test_estimator_of_other_oricorn_weights_is_refused(agent):
+    with pytest.raises(EstimatorWeightsError, match="other oriCORN weights"):
+        DefPerception(None, agent.params, agent.oricorn_config, oricorn_sha256="0" * 64)
+
+
 def test_hold_action_stays_put(agent_env):
     obs, _ = agent_env.reset(seed=6)
     action = hold_action(obs)

@@ -9,7 +9,7 @@ import pytest
 from defcorn_agent import cli
 from defcorn_agent.checkpoint import CheckpointError, load_meta
 from defcorn_agent.oricorn.config import default_config, small_config
-from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
+from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain, restore_or_create
 from defcorn_agent.oricorn.weights import export_weights, load_weights
 
 # Held-out pairs from the train pool here: the same code as the test split, without a second compile.
@@ -55,6 +55,21 @@ def test_exported_weights_load_and_evaluate(trained, tmp_path, capsys):
     assert set(result["accuracy"]) == {"occ_acc", "ray_acc", "col_acc", "plane_acc"}
     assert all(0.0 <= v <= 1.0 for v in result["accuracy"].values())
     capsys.readouterr()
+
+
+def test_training_can_start_from_exported_weights(trained, tmp_path):
+    workdir, _ = trained
+    weights = export_weights(workdir / "checkpoint", tmp_path / "weights")
+    params, _, meta = load_weights(weights)
+    state, step, init = restore_or_create(tmp_path / "new" / "checkpoint", MODEL, seed=5, init_weights=weights)
+    assert step == 0 and init["sha256"] == meta["sha256"]
+    for ours, theirs in zip(jax.tree.leaves(state.params), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(ours, theirs)
+    pretrain(tmp_path / "new", minutes=5, max_steps=1, config=TINY, model_config=MODEL, progress=False,
+             init_weights=weights)
+    assert load_meta(tmp_path / "new" / "checkpoint")["config"]["init"] == init  # on record in the checkpoint
+    with pytest.raises(CheckpointError, match="another model config"):
+        restore_or_create(tmp_path / "other", default_config(), seed=0, init_weights=weights)
 
 
 def test_missing_weights_are_a_clear_error(tmp_path):

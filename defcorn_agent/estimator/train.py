@@ -148,9 +148,14 @@ def export_estimator(checkpoint: str | Path, out: str | Path) -> Path:
     return export_params(checkpoint, out, create_train_state(model.init_params(jax.random.PRNGKey(0), config)))
 
 
-def load_estimator(folder: str | Path) -> tuple[dict, EstimatorConfig, dict]:
-    """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted."""
+def load_estimator(folder: str | Path, oricorn_sha256: str | None = None) -> tuple[dict, EstimatorConfig, dict]:
+    """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted, or
+    when ``oricorn_sha256`` is given and the estimator learnt the targets of other oriCORN weights."""
     config = _config_from_meta(Path(folder))
     params, meta = restore_params(folder, lambda: model.init_params(jax.random.PRNGKey(0), config))
+    trained_on = meta["config"].get("oricorn_sha256")
+    if oricorn_sha256 is not None and trained_on != oricorn_sha256:
+        raise CheckpointError(f"{folder} was trained on the targets of other oriCORN weights (sha256 {trained_on}, "
+                              f"not {oricorn_sha256}): use the oriCORN weights it was trained with, or retrain it")
     return params, config, meta
 

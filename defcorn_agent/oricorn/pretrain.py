@@ -25,6 +25,7 @@ import numpy as np
 from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.parallel import DataParallel, to_host
 
 #: Accuracies of the official oriCORN after about a week on one RTX 3090, and this project's targets.
@@ -118,22 +119,35 @@ def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[s
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def restore_or_create(folder: Path, model_config: OricornConfig, seed: int) -> tuple[TrainState, int]:
-    """The checkpointed train state in ``folder`` (and its step), or a fresh one at step 0."""
+def restore_or_create(folder: Path, model_config: OricornConfig, seed: int,
+                      init_weights: str | Path | None = None) -> tuple[TrainState, int, dict | None]:
+    """The checkpointed train state in ``folder``, its step and the record of where its first run started
+    (None: random parameters). Without a checkpoint: step 0, with the parameters of the weights folder
+    ``init_weights`` (a fresh optimiser) or random ones."""
     state = create_train_state(jax.random.PRNGKey(seed), model_config)
-    if not (folder / "meta.json").exists():
-        return state, 0
-    stored = load_meta(folder)["config"].get("model")
-    if stored != dataclasses.asdict(model_config):
-        raise CheckpointError(f"checkpoint {folder} was trained with another model config: {stored}")
-    restored, meta = restore(folder, state)
-    return restored, int(meta["step"])
+    if (folder / "meta.json").exists():
+        stored = load_meta(folder)["config"]
+        if stored.get("model") != dataclasses.asdict(model_config):
+            raise CheckpointError(f"checkpoint {folder} was trained with another model config: {stored.get('model')}")
+        restored, meta = restore(folder, state)
+        return restored, int(meta["step"]), stored.get("init")
+    if init_weights is None:
+        return state, 0, None
+    params, config, meta = load_weights(init_weights)
+    if config != model_config:
+        raise CheckpointError(f"{init_weights} holds weights of another model config: {dataclasses.asdict(config)}")
+    return state.replace(params=params), 0, {"weights": str(init_weights), "sha256": meta.get("sha256"),
+                                             "step": meta.get("step")}
 
 
 def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
              config: PretrainConfig = PretrainConfig(), model_config: OricornConfig | None = None,
-             data: str | Path | None = None, progress: bool = True, dp: DataParallel | None = None) -> dict:
+             data: str | Path | None = None, progress: bool = True, dp: DataParallel | None = None,
+             init_weights: str | Path | None = None) -> dict:
     """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint.
+
+    ``init_weights``: a weights folder (e.g. ``assets/oricorn``) to start from instead of random
+    parameters, with a fresh optimiser; ignored when the work folder holds a checkpoint (that is resumed).
 
     ``config.batch_size`` is the global batch, split over ``dp`` (default: every device of every
     process); only process 0 writes the checkpoint and metrics. Returns a summary: steps, pairs/s
@@ -146,9 +160,11 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     ckpt = workdir / "checkpoint"
     model_config = model_config or default_config()
     dp = dp or DataParallel.create()
-    state, step = restore_or_create(ckpt, model_config, config.seed)
+    state, step, init = restore_or_create(ckpt, model_config, config.seed, init_weights)
     state, step_fn = dp.replicate(state), dp.jit_replicated(train_step)
     meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
+    if init is not None:
+        meta_config["init"] = init
     batches = shard_batches(data, config, step, dp) if data else online_batches(config, step, dp=dp)
     eval_set = held_out_pairs(config, config.eval_pairs, split=config.eval_split, dp=dp) if config.eval_pairs else []
     log = (workdir / "metrics.jsonl").open("a") if dp.is_main else None

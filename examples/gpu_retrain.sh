@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# GPU pipeline that continues oriCORN's pre-training, then trains the estimator on the new weights'
+# targets. Run it through examples/gpu_job.sh:
+#   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_retrain.sh "$OUT" 560
+# Stages (minutes from the environment, defaults in brackets):
+#   0. oriCORN from INIT_ORICORN [assets/oricorn] ("" = random) for ORICORN_MINUTES [10.5], alone on the
+#      GPU; beside it on the CPUs the estimator's TEST scenes and TRAIN scenes (WORKERS [12]). The new
+#      weights then replace assets/oricorn in this copy of the project (the GPU host's), and their
+#      held-out accuracy, the collision benchmark and the estimation ceiling are measured.
+#   1. examples/gpu_estimator.sh from its stage 2: DEF from random weights (the shipped ones learnt the
+#      old weights' targets), oracle planning beside it with the new oriCORN, the estimation table; its
+#      options apply (BASELINES="" trains DEF alone).
+# Products (top of runs/results): oricorn.tgz (weights and metrics), then gpu_estimator.sh's.
+# A CPU smoke run, in a scratch copy of the project (stage 0 replaces assets/oricorn):
+#   INIT_ORICORN= MODEL=small IMAGE_SIZE=16x28 ORICORN_MINUTES=0.5 ... bash examples/gpu_job.sh examples/gpu_retrain.sh out
+set -u
+res=${res:-runs/results}
+logs=$res/logs
+mkdir -p "$logs"
+log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.exit(eval_main())')
+minutes=${ORICORN_MINUTES:-10.5}
+size=${IMAGE_SIZE:-64x112}
+init=${INIT_ORICORN-assets/oricorn}
+init_options=()
+[ -n "$init" ] && init_options=(--init-weights "$init")
+
+log "0 oriCORN from ${init:-random weights} ($minutes min); scenes beside"
+python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards "${TEST_SHARDS:-4}" --seed 7 \
+  --image-size "$size" --workers 2 --no-progress > "$logs/scenes_test.log" 2>&1 &
+test_scenes=$!
+python -m defcorn_env.datagen.cli scenes --out runs/scenes --shards 1000 --image-size "$size" --workers "${WORKERS:-12}" \
+  --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
+train_scenes=$!
+python -m defcorn_agent.cli oricorn --workdir runs/oricorn "${init_options[@]}" --seed 1 --minutes "$minutes" \
+  --model "${MODEL:-default}" --batch-size "${ORICORN_BATCH:-256}" --object-chunk 256 --eval-every 1000 \
+  --eval-pairs 2048 --no-progress > "$logs/oricorn_train.log" 2>&1
+python -m defcorn_agent.cli oricorn --workdir runs/oricorn --export runs/oricorn/weights >> "$logs/oricorn_train.log" 2>&1
+cp runs/oricorn/metrics.jsonl "$logs/metrics_oricorn.jsonl"
+tar czf "$res/oricorn.tgz.part" -C runs/oricorn weights metrics.jsonl && mv "$res/oricorn.tgz.part" "$res/oricorn.tgz"
+rm -rf assets/oricorn && cp -r runs/oricorn/weights assets/oricorn  # from here on everything uses the new weights
+
+log "0b new oriCORN: held-out accuracy, collision benchmark, estimation ceiling"
+"${eval_cli[@]}" oricorn --pairs 4096 --out "$logs/oricorn_eval.json" > "$logs/oricorn_eval.log" 2>&1 &
+timeout 240 python benchmarks/collision.py --weights assets/oricorn --pairs 2048 --out "$logs/collision.json" \
+  > "$logs/collision.log" 2>&1 &
+wait "$test_scenes"
+"${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 1 \
+  --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
+wait  # the TRAIN scenes too
+FROM_STAGE=2 bash examples/gpu_estimator.sh
