@@ -20,11 +20,12 @@ def estimator_weights(tmp_path_factory):
     slot's confidence is then 0.5, not above epsilon: nothing is kept). Never shipped."""
     from defcorn_agent.oricorn.weights import load_weights
 
-    config = estimator_configs.small_config(load_weights()[1], num_slots=16)  # N as the oracle pads to
+    _, oricorn_config, oricorn_meta = load_weights()
+    config = estimator_configs.small_config(oricorn_config, num_slots=16)  # N as the oracle pads to
     shapes = jax.eval_shape(lambda: estimator_model.init_params(jax.random.PRNGKey(0), config))
     params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
     return save(tmp_path_factory.mktemp("estimator") / "weights", params,
-                {"estimator": json_ready(dataclasses.asdict(config))}, step=0)
+                {"estimator": json_ready(dataclasses.asdict(config)), "oricorn_sha256": oricorn_meta["sha256"]}, step=0)
 
 
 def json_ready(d: dict) -> dict:
