@@ -43,10 +43,11 @@ rm -rf assets/oricorn && cp -r runs/oricorn/weights assets/oricorn  # from here 
 
 log "0b new oriCORN: held-out accuracy, collision benchmark, estimation ceiling"
 "${eval_cli[@]}" oricorn --pairs 4096 --out "$logs/oricorn_eval.json" > "$logs/oricorn_eval.log" 2>&1 &
+oricorn_eval=$!
 timeout 240 python benchmarks/collision.py --weights assets/oricorn --pairs 2048 --out "$logs/collision.json" \
-  > "$logs/collision.log" 2>&1 &
+  > "$logs/collision.log" 2>&1 &  # it may run on beside the estimator's training
 wait "$test_scenes"
 "${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 1 \
   --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
-wait  # the TRAIN scenes too
+wait "$oricorn_eval" "$train_scenes"
 FROM_STAGE=2 bash examples/gpu_estimator.sh
