@@ -46,7 +46,7 @@ from defcorn_agent.planning.errors import NoPlacementError, PlanningError
 from defcorn_agent.planning.grasp import Grasp, GraspConfig, plan_grasp
 from defcorn_agent.planning.ik import PandaIK, place_configurations
 from defcorn_agent.planning.latent_robot import build_latent_robot, in_hand_frame, with_attached
-from defcorn_agent.planning.motion import MotionConfig, MotionPlan, interpolate, plan_motion
+from defcorn_agent.planning.motion import MotionConfig, MotionPlan, interpolate_path, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
 from defcorn_agent.planning.place import PlaceConfig, PlacementCandidate, plan_placements, reach_order
 from defcorn_agent.planning.scene import scene_obstacles, support_height
@@ -321,7 +321,8 @@ class DefCornAgent:
             except PlanningError:
                 continue
             # The place pose itself is certified by plan_placements; the descent to it must be free.
-            descent = interpolate(stages["preplace"], stages["place"], cfg.grasp.resolution)[:-1]
+            descent = interpolate_path(np.concatenate([stages["preplace"][None], stages["descent"]]),
+                                       cfg.grasp.resolution)[:-1]
             if carrying(descent).any() or (onto and arm(descent).any()):
                 continue
             plan.placement, plan.place_configurations = candidate, stages
@@ -343,7 +344,7 @@ class DefCornAgent:
         plan.reach = plan_motion(self._checker(with_attached(latent), obstacles), q0, stages["pregrasp"], cfg.motion)
         # The gripper closes (and opens) in an action of its own, on an arm at rest: the env gives a path only
         # 0.2 s to settle, and fingers closing on a still moving hand push the object aside.
-        actions = [{"path": np.concatenate([plan.reach.action(), stages["grasp"][None]]), "gripper": 0},
+        actions = [{"path": np.concatenate([plan.reach.action(), stages["approach"]]), "gripper": 0},
                    {"path": stages["grasp"][None], "gripper": 1}]
         if plan.command.relation is None:
             actions.append({"path": stages["lift"][None], "gripper": 1})
@@ -351,7 +352,7 @@ class DefCornAgent:
             place = plan.place_configurations
             carrying = self._carry_checker(plan, latent, obstacles.without(plan.target_slots))
             plan.carry = plan_motion(carrying, stages["lift"], place["preplace"], cfg.motion)
-            actions.append({"path": np.concatenate([stages["lift"][None], plan.carry.action(), place["place"][None]]),
+            actions.append({"path": np.concatenate([stages["lift"][None], plan.carry.action(), place["descent"]]),
                             "gripper": 1})
             actions.append({"path": place["place"][None], "gripper": 0})
         for action in actions:

@@ -175,7 +175,7 @@ def test_oracle_grasp_holds_a_can_through_the_lift():
     grasp = plan_grasp(params, config, latent, obstacles, [k], float(objects.radius[k]), PandaIK(obs["robot_base"]),
                        obs["qpos"][:7], GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15))
     stages = grasp.configurations
-    env.step({"path": np.stack([stages["pregrasp"], stages["grasp"]]), "gripper": 0})  # open, arm comes to rest
+    env.step({"path": np.concatenate([stages["pregrasp"][None], stages["approach"]]), "gripper": 0})  # open, at rest
     _, _, _, _, info = env.step({"path": stages["grasp"][None], "gripper": 1})
     assert info["held"], "the fingers closed on the can"
     _, reward, _, _, info = env.step({"path": stages["lift"][None], "gripper": 1})

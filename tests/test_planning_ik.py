@@ -5,10 +5,14 @@ import numpy as np
 import pytest
 
 from defcorn_agent.planning.errors import IKError, PlanningInputError
+from scipy.spatial.transform import Rotation
+
 from defcorn_agent.planning.ik import PandaIK, grasp_configurations, place_configurations, pose
+from defcorn_agent.planning.motion import interpolate_path
 from defcorn_env import robot
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # gripper z pointing down
+TILTED = DOWN @ Rotation.from_euler("xz", [35, 60], degrees=True).as_matrix()  # approach 35 degrees off vertical
 
 
 @pytest.fixture(scope="module")
@@ -46,15 +50,31 @@ def test_unreachable_targets_raise(ik):
 def test_pick_and_place_stages(ik):
     grasp = pose(DOWN, [0.5, 0.1, 0.65])
     qs = grasp_configurations(ik, grasp, robot.HOME_QPOS, approach=0.1, lift=0.15)
-    assert list(qs) == ["pregrasp", "grasp", "lift"]
+    assert list(qs) == ["pregrasp", "approach", "grasp", "lift"]
+    np.testing.assert_array_equal(qs["approach"][-1], qs["grasp"])
     _assert_at(ik, qs["grasp"], grasp)
     np.testing.assert_allclose(ik.fk(qs["pregrasp"])[:3, 3], [0.5, 0.1, 0.75], atol=3e-3)  # backed off along -z_gripper
     np.testing.assert_allclose(ik.fk(qs["lift"])[:3, 3], [0.5, 0.1, 0.80], atol=3e-3)
     placed = place_configurations(ik, pose(DOWN, [0.45, -0.2, 0.6]), qs["lift"])
-    assert list(placed) == ["preplace", "place", "retreat"]
+    assert list(placed) == ["preplace", "descent", "place", "retreat"]
     np.testing.assert_allclose(ik.fk(placed["preplace"])[:3, 3], [0.45, -0.2, 0.7], atol=3e-3)
     with pytest.raises(IKError, match="grasp"):
         grasp_configurations(ik, pose(DOWN, [0.3, 0.0, -0.5]), robot.HOME_QPOS)
+
+
+def test_line_keeps_the_hand_on_the_straight_line(ik):
+    grasp = pose(TILTED, [0.55, -0.1, 0.55])
+    qs = grasp_configurations(ik, grasp, robot.HOME_QPOS, approach=0.1, step=0.02)
+    start, end = ik.fk(qs["pregrasp"])[:3, 3], grasp[:3, 3]
+    assert len(qs["approach"]) == 5
+
+    def worst_offset(path):  # the hand's largest distance from the line as the env moves the joints linearly
+        points = np.array([ik.fk(q)[:3, 3] for q in interpolate_path(path, 0.002)])
+        return np.linalg.norm(np.cross(points - start, end - start), axis=1).max() / np.linalg.norm(end - start)
+
+    on_line = worst_offset(np.concatenate([qs["pregrasp"][None], qs["approach"]]))
+    direct = worst_offset(np.stack([qs["pregrasp"], qs["grasp"]]))
+    assert on_line < ik.config.position_tolerance and on_line < direct / 2, (on_line, direct)
 
 
 def test_position_only_solve_ignores_the_orientation(ik):

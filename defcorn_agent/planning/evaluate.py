@@ -188,7 +188,7 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
     except PlanningError as exc:
         reason = getattr(exc, "reason", None) if isinstance(exc, NoGraspError) else None
         return {**row, "success": False, "failure": type(exc).__name__ + (f": {reason}" if reason else "")}
-    path = np.concatenate([reach.action(), chosen.configurations["grasp"][None]])
+    path = np.concatenate([reach.action(), chosen.configurations["approach"]])
     if len(path) > env.config.max_waypoints:
         return {**row, "success": False, "failure": "path too long"}
     target = env.command.target_index

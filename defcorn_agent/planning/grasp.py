@@ -41,7 +41,7 @@ approach (``approach_checks`` poses backed off along -z), in one of two ways (``
 
 The best free candidate that IK reaches wins (IK with ``ik_restarts`` restarts per stage: candidates
 are plentiful, unreachable ones should fail fast) and, given a whole-robot checker, only if the arm's
-joint-space approach (pre-grasp -> grasp, as the env executes it) is free too.
+approach (pre-grasp -> grasp on the straight line, in IK steps of ``approach_step``) is free too.
 """
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ from defcorn_agent.planning.collision import Obstacles, pair_logits, points_in_s
 from defcorn_agent.planning.errors import IKError, NoGraspError, PlanningInputError
 from defcorn_agent.planning.ik import PandaIK, grasp_configurations
 from defcorn_agent.planning.latent_robot import LatentRobot, surface_samples
-from defcorn_agent.planning.motion import interpolate
+from defcorn_agent.planning.motion import interpolate_path
 from defcorn_env import robot
 from defcorn_env.datagen.pool import robot_collision_meshes
 
@@ -90,6 +90,7 @@ class GraspConfig:
     check_chunk: int = 64  # of those, checked per jitted call
     approach: float = 0.10  # pre-grasp distance along the hand's -z, checked at approach_checks poses
     approach_checks: int = 3
+    approach_step: float = 0.02  # the arm follows the approach line in IK steps this long (m)
     gripper_check: str = "occ"  # "col" | "occ": how the open gripper is checked (module docstring)
     gripper_points: int = 256  # "occ": points on the gripper's surface
     occ_threshold: float = 0.0  # "occ": an f_occ logit above this at a gripper point is a collision
@@ -477,12 +478,14 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
         hand = np.eye(4)
         hand[:3, :3], hand[:3, 3] = rot[i], trans[i]
         try:
-            stages = grasp_configurations(ik, hand, q_start, grasp.approach, grasp.lift, restarts=grasp.ik_restarts)
+            stages = grasp_configurations(ik, hand, q_start, grasp.approach, grasp.lift, grasp.ik_restarts,
+                                          grasp.approach_step)
         except IKError as exc:
             stage = str(exc).split(":")[0]
             failures[stage] = failures.get(stage, 0) + 1
             continue
-        if checker is not None and np.any(checker(interpolate(stages["pregrasp"], stages["grasp"], grasp.resolution))):
+        approach = np.concatenate([stages["pregrasp"][None], stages["approach"]])
+        if checker is not None and np.any(checker(interpolate_path(approach, grasp.resolution))):
             failures["approach"] = failures.get("approach", 0) + 1
             continue
         return Grasp(pose=hand, score=float(scores[i]), contacts=contacts[i], normals=normals[i],

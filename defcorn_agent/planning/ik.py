@@ -5,7 +5,10 @@ planned in) or the ``end_effector`` site. ``solve`` iterates mink's QP until the
 tolerance, restarting from perturbed seeds when it stalls; a target it cannot reach raises
 ``IKError`` with the residual -- nothing is silently approximated. ``grasp_configurations`` and
 ``place_configurations`` chain the stages of a pick (pre-grasp, grasp, lift) or a place
-(pre-place, place, retreat), each warm-started from the previous one.
+(pre-place, place, retreat), each warm-started from the previous one. The envs move the joints linearly
+between waypoints, which bends the hand's path between two poses 10 cm apart by 2-8 mm: the final
+approach to a grasp and the descent to a place are therefore ``line_configurations``, IK solutions
+at most ``step`` apart on the straight line.
 """
 from __future__ import annotations
 
@@ -127,11 +130,28 @@ def _shift(target: np.ndarray, offset) -> np.ndarray:
     return out
 
 
-def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10,
-                         restarts: int | None = None) -> dict:
-    """Pre-grasp (backed off ``approach`` m along the gripper's -z), grasp, lift (``lift`` m up in the world).
+def line_configurations(ik: PandaIK, start_pose, end_pose, q_start, step: float = 0.02, stage: str = "line",
+                        restarts: int | None = None) -> np.ndarray:
+    """Configurations (n, 7) that move the frame from ``start_pose`` to ``end_pose`` (4, 4) on the straight line
+    (the position interpolated, ``end_pose``'s orientation held), at most ``step`` m apart, each solved from the
+    one before (``q_start`` (7,) at ``start_pose``); the last reaches ``end_pose``. IKError names ``stage``."""
+    start, end = np.asarray(start_pose, np.float64), np.asarray(end_pose, np.float64)
+    n = max(1, int(np.ceil(np.linalg.norm(end[:3, 3] - start[:3, 3]) / step - 1e-9)))
+    path, q = [], q_start
+    for t in np.arange(1, n + 1) / n:
+        target = end.copy()
+        target[:3, 3] = (1 - t) * start[:3, 3] + t * end[:3, 3]
+        q = ik.solve(target, q, stage, restarts)
+        path.append(q)
+    return np.stack(path)
 
-    Returns {"pregrasp", "grasp", "lift"} -> (7,); raises IKError naming the first unreachable stage.
+
+def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10,
+                         restarts: int | None = None, step: float = 0.02) -> dict:
+    """Pre-grasp (backed off ``approach`` m along the gripper's -z), approach, grasp, lift (``lift`` m up in the world).
+
+    Returns {"pregrasp", "grasp", "lift"} -> (7,) and "approach" -> (n, 7), the straight line pre-grasp -> grasp
+    in ``step`` m steps (its last row is "grasp"); raises IKError naming the first unreachable stage.
     ``restarts``: of each stage's solve (default the IK config's). A lift the hand cannot reach in the grasp's
     orientation (a tilted grasp lifted 55 cm is often out of the Panda's reach) is solved for its position
     alone, from the grasp configuration: the held object may turn, the fingers keep it.
@@ -139,20 +159,26 @@ def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.1
     grasp_pose = np.asarray(grasp_pose, np.float64)
     pre = _shift(grasp_pose, -approach * grasp_pose[:3, 2])
     q_pre = ik.solve(pre, q_start, "pregrasp", restarts)
-    q_grasp = ik.solve(grasp_pose, q_pre, "grasp", restarts)
+    line = line_configurations(ik, pre, grasp_pose, q_pre, step, "grasp", restarts)
     lifted = _shift(grasp_pose, (0, 0, lift))
     try:
-        q_lift = ik.solve(lifted, q_grasp, "lift", restarts)
+        q_lift = ik.solve(lifted, line[-1], "lift", restarts)
     except IKError:
-        q_lift = ik.solve(lifted, q_grasp, "lift", restarts, orientation=False)
-    return {"pregrasp": q_pre, "grasp": q_grasp, "lift": q_lift}
+        q_lift = ik.solve(lifted, line[-1], "lift", restarts, orientation=False)
+    return {"pregrasp": q_pre, "approach": line, "grasp": line[-1], "lift": q_lift}
 
 
-def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10, restarts: int | None = None) -> dict:
-    """Pre-place (``approach`` m above), place, retreat (backed off along the gripper's -z) -> (7,) each."""
+def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10, restarts: int | None = None,
+                         step: float = 0.02) -> dict:
+    """Pre-place (``approach`` m above), descent, place, retreat (backed off along the gripper's -z).
+
+    Returns {"preplace", "place", "retreat"} -> (7,) and "descent" -> (n, 7), the straight line pre-place -> place
+    in ``step`` m steps (its last row is "place").
+    """
     place_pose = np.asarray(place_pose, np.float64)
-    q_pre = ik.solve(_shift(place_pose, (0, 0, approach)), q_start, "preplace", restarts)
-    q_place = ik.solve(place_pose, q_pre, "place", restarts)
+    above = _shift(place_pose, (0, 0, approach))
+    q_pre = ik.solve(above, q_start, "preplace", restarts)
+    line = line_configurations(ik, above, place_pose, q_pre, step, "place", restarts)
     retreat = _shift(place_pose, -approach * place_pose[:3, 2])
-    return {"preplace": q_pre, "place": q_place, "retreat": ik.solve(retreat, q_place, "retreat", restarts)}
-
+    return {"preplace": q_pre, "descent": line, "place": line[-1],
+            "retreat": ik.solve(retreat, line[-1], "retreat", restarts)}

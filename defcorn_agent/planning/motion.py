@@ -67,6 +67,12 @@ def interpolate(a: np.ndarray, b: np.ndarray, resolution: float) -> np.ndarray:
     return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
 
 
+def interpolate_path(path: np.ndarray, resolution: float) -> np.ndarray:
+    """Configurations along the waypoints (K, 7) in order, at most ``resolution`` apart in every joint."""
+    pieces = [interpolate(a, b, resolution)[:-1] for a, b in zip(path[:-1], path[1:])]
+    return np.concatenate(pieces + [path[-1:]])
+
+
 class _Counter:
     """The checker, counting configurations; those within ``radius`` of an endpoint in ``escape`` are free."""
 
