@@ -31,6 +31,7 @@ def test_motion_benchmark_reports_oracle_and_orion_rows(params):
         assert planned or sum(out[row]["failures"].values()) == 1
         assert not planned or (out[row]["nodes_in_collision"] >= 0 and out[row]["checked"] > 0)
     assert out["orion"]["setup_s"] > 0
+    assert list(out["oracle"]["outcomes"]) == list(out["orion"]["outcomes"]) == ["3"]  # by seed
 
 
 def test_grasp_benchmark_records_failures_by_kind(params):
@@ -41,6 +42,7 @@ def test_grasp_benchmark_records_failures_by_kind(params):
     assert row["success"] == 1.0 or sum(row["failures"].values()) == 1
     (category, (successes, scenes)), = row["by_category"].items()
     assert scenes == 1 and successes == row["success"] and category in CATEGORIES
+    assert row["outcomes"] == {"0": "success" if row["success"] else next(iter(row["failures"]))}
     assert out["grasp_config"]["lift"] >= 0.5
 
 

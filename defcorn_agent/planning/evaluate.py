@@ -91,7 +91,8 @@ def _obstacles(scene: SceneStates, boxes: np.ndarray):
 
 
 def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
-    """Success rate and means over scenes; time means leave out the first scene (compilation)."""
+    """Success rate and means over scenes; time means leave out the first scene (compilation). ``outcomes``: each
+    scene's seed -> "success" or its failure (for paired comparisons of two runs)."""
     timed = rows[1:] or rows
     out = {"scenes": len(rows), "success": float(np.mean([r["success"] for r in rows])) if rows else float("nan")}
     for key in keys:
@@ -102,6 +103,7 @@ def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
         if r.get("failure"):
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     out["failures"] = failures
+    out["outcomes"] = {str(r["seed"]): r.get("failure") or "success" for r in rows if "seed" in r}
     categories = sorted({r["category"] for r in rows if "category" in r})
     if categories:  # grasp: successes / scenes by the target's category
         out["by_category"] = {c: [sum(r["success"] for r in rows if r.get("category") == c),
@@ -151,13 +153,13 @@ def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int 
         sources = [("oracle", truth)] + ([("estimated", estimate(obs, info))] if estimate is not None else [])
         for name, scene in sources:
             checker = CollisionChecker(params, config, robot_here, _obstacles(scene, obs[OBS_BOXES]), threshold)
-            rows[name].append(_motion_row(env, checker, scene, motion, obs))
+            rows[name].append({"seed": seed + i, **_motion_row(env, checker, scene, motion, obs)})
         if i < orion_scenes:
             start = time.perf_counter()
             checker = OrionChecker(params, config, robot_here, _obstacles(truth, obs[OBS_BOXES]))
             row = _motion_row(env, checker, replace(truth, seconds=time.perf_counter() - start), motion, obs)
             row["setup_s"] = row.pop("perception_s")
-            rows["orion"].append(row)
+            rows["orion"].append({"seed": seed + i, **row})
     env.close()
     return {"task": "motion", "seed": seed, **{k: _summary(v, MOTION_KEYS) for k, v in rows.items() if v},
             "device": _device(), "motion_config": motion.__dict__, "paper": PAPER["motion"],
@@ -235,8 +237,8 @@ def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int =
             break
         for name, fn in [("oracle", oracle)] + ([("estimated", estimate)] if estimate is not None else []):
             obs, info = env.reset(seed=seed + i)
-            rows[name].append(_grasp_row(env, params, config, latent.at(env.scene.robot_base), fn(obs, info), grasp,
-                                         motion, threshold, obs))
+            rows[name].append({"seed": seed + i, **_grasp_row(env, params, config, latent.at(env.scene.robot_base),
+                                                              fn(obs, info), grasp, motion, threshold, obs)})
     env.close()
     return {"task": "grasp", "seed": seed, **{k: _summary(v, GRASP_KEYS) for k, v in rows.items() if v},
             "device": _device(), "grasp_config": grasp.__dict__, "paper": PAPER["grasp"], "targets": TARGETS["grasp"]}
