@@ -9,7 +9,7 @@
 #      held-out accuracy, the collision benchmark and the estimation ceiling are measured.
 #   1. examples/gpu_estimator.sh from its stage 2: DEF from random weights (the shipped ones learnt the
 #      old weights' targets), oracle planning beside it with the new oriCORN, the estimation table; its
-#      options apply (BASELINES="" trains DEF alone).
+#      options apply (BASELINES="" trains DEF alone). ESTIMATOR=0 stops after stage 0.
 # Products (top of runs/results): oricorn.tgz (weights and metrics), then gpu_estimator.sh's.
 # A CPU smoke run, in a scratch copy of the project (stage 0 replaces assets/oricorn):
 #   INIT_ORICORN= MODEL=small IMAGE_SIZE=16x28 ORICORN_MINUTES=0.5 ... bash examples/gpu_job.sh examples/gpu_retrain.sh out
@@ -50,4 +50,9 @@ wait "$test_scenes"
 "${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 1 \
   --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
 wait "$oricorn_eval" "$train_scenes"
+if [ "${ESTIMATOR:-1}" = 0 ]; then
+  wait  # the collision benchmark
+  tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
+  log "done"; touch "$res/done"; exit 0
+fi
 FROM_STAGE=2 bash examples/gpu_estimator.sh
