@@ -89,6 +89,12 @@ def export_params(checkpoint: str | Path, out: str | Path, template_state: Any) 
     return save(out, state.params, meta["config"], meta["step"], **extra)
 
 
+def init_record(folder: str | Path, meta: dict[str, Any]) -> dict[str, Any]:
+    """Where a run's parameters came from, kept in its checkpoint's config as ``init``: the weights folder
+    and that folder's sha256 and step (``meta``)."""
+    return {"weights": str(folder), "sha256": meta.get("sha256"), "step": meta.get("step")}
+
+
 def restore_params(folder: str | Path, make_template: Callable[[], Any]) -> tuple[Any, dict[str, Any]]:
     """:func:`restore` into the shapes of ``make_template()`` (e.g. a model's initialiser), which is only
     traced (``jax.eval_shape``), never compiled or run; returns (params as device arrays, meta)."""

@@ -3,10 +3,9 @@ import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
 
 import numpy as np
 import pytest
-
-from defcorn_agent.planning.errors import IKError, PlanningInputError
 from scipy.spatial.transform import Rotation
 
+from defcorn_agent.planning.errors import IKError, PlanningInputError
 from defcorn_agent.planning.ik import PandaIK, grasp_configurations, place_configurations, pose
 from defcorn_agent.planning.motion import interpolate_path
 from defcorn_env import robot

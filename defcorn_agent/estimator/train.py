@@ -17,7 +17,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore, restore_params, save
+from defcorn_agent.checkpoint import (CheckpointError, export_params, init_record, load_meta, restore, restore_params,
+                                     save)
 from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
@@ -92,10 +93,8 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
         params = make_params()
     else:
         params, init_meta = restore_params(init_weights, make_params)
-        if init_meta["config"].get("oricorn_sha256") != oricorn_meta["sha256"]:
-            raise CheckpointError(f"{init_weights} was trained on targets of other oriCORN weights")
-        meta_config["init"] = {"weights": str(init_weights), "sha256": init_meta.get("sha256"),
-                               "step": init_meta.get("step")}
+        _check_targets(init_weights, init_meta, oricorn_meta["sha256"])
+        meta_config["init"] = init_record(init_weights, init_meta)
     state = create_train_state(params, train.learning_rate)
     if (ckpt / "meta.json").exists():
         stored = load_meta(ckpt)["config"]
@@ -153,9 +152,16 @@ def load_estimator(folder: str | Path, oricorn_sha256: str | None = None) -> tup
     when ``oricorn_sha256`` is given and the estimator learnt the targets of other oriCORN weights."""
     config = _config_from_meta(Path(folder))
     params, meta = restore_params(folder, lambda: model.init_params(jax.random.PRNGKey(0), config))
+    if oricorn_sha256 is not None:
+        _check_targets(folder, meta, oricorn_sha256)
+    return params, config, meta
+
+
+def _check_targets(folder: str | Path, meta: dict, oricorn_sha256: str) -> None:
+    """CheckpointError unless the estimator weights of ``meta`` learnt the targets of the oriCORN weights
+    with this sha256."""
     trained_on = meta["config"].get("oricorn_sha256")
-    if oricorn_sha256 is not None and trained_on != oricorn_sha256:
+    if trained_on != oricorn_sha256:
         raise CheckpointError(f"{folder} was trained on the targets of other oriCORN weights (sha256 {trained_on}, "
                               f"not {oricorn_sha256}): use the oriCORN weights it was trained with, or retrain it")
-    return params, config, meta
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from defcorn_agent.checkpoint import CheckpointError, load_meta, restore, save
+from defcorn_agent.checkpoint import CheckpointError, init_record, load_meta, restore, save
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
 from defcorn_agent.oricorn.weights import load_weights
@@ -136,8 +136,7 @@ def restore_or_create(folder: Path, model_config: OricornConfig, seed: int,
     params, config, meta = load_weights(init_weights)
     if config != model_config:
         raise CheckpointError(f"{init_weights} holds weights of another model config: {dataclasses.asdict(config)}")
-    return state.replace(params=params), 0, {"weights": str(init_weights), "sha256": meta.get("sha256"),
-                                             "step": meta.get("step")}
+    return state.replace(params=params), 0, init_record(init_weights, meta)
 
 
 def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
