@@ -1,7 +1,18 @@
-"""Test-wide setup: offscreen rendering needs its GL backend chosen before mujoco is imported."""
+"""Test-wide setup, in the environment so that the tests' child processes inherit it:
+- offscreen rendering needs its GL backend chosen before mujoco is imported;
+- the tests are bound by XLA compile time more than run time: XLA's CPU backend compiles at LLVM's
+  optimisation level 0 (half the compile time; the heaviest run-time tests take up to 1.5 times as long);
+- the compiled programs go to a persistent cache in this checkout's .pytest_cache, which the pytest
+  workers and child processes share (they compile many of the same programs; a fresh clone starts empty).
+"""
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
 import pytest  # noqa: E402

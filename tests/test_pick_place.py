@@ -56,7 +56,9 @@ def env():
 
 
 def test_check_env_passes():
-    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=48, num_objects=2, scene_kind="table")
+    # 4 waypoints: the random paths that check_env steps through then need a 16th of the simulation
+    e = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=48, num_objects=2, scene_kind="table",
+                 max_waypoints=4)
     check_env(e.unwrapped, skip_render_check=True)
     e.close()
 
