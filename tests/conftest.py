@@ -1,7 +1,7 @@
 """Test-wide setup, in the environment so that the tests' child processes inherit it:
 - offscreen rendering needs its GL backend chosen before mujoco is imported;
 - the tests are bound by XLA compile time more than run time: XLA's CPU backend compiles at LLVM's
-  optimisation level 0 (half the compile time; the heaviest run-time tests take up to 1.5 times as long);
+  optimisation level 1 (two thirds of the default's compile time; level 0 doubles the heavy tests' run time);
 - the compiled programs go to a persistent cache in this checkout's .pytest_cache, which the pytest
   workers and child processes share (they compile many of the same programs; a fresh clone starts empty).
 """
@@ -10,12 +10,23 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
 import pytest  # noqa: E402
+
+# The slowest files (``pytest --durations=0`` on 2 cores, 2026-12-18: 140-50 s each) run first, so that
+# under ``-n 2 --dist loadfile`` the short files fill the end instead of one worker waiting on the other.
+SLOW_FILES = ("test_parallel.py", "test_estimator_train.py", "test_planning_motion.py", "test_grounding_shipped.py",
+              "test_planning_evaluate.py", "test_datagen_pairs.py", "test_planning_collision.py",
+              "test_oricorn_pretrain.py", "test_planning_orion.py", "test_pickplace_eval.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable: file order kept otherwise
 
 
 @pytest.fixture(scope="session")
