@@ -23,9 +23,6 @@ on an arm at rest (the env lets a path settle for only 0.2 s). ``act(obs)`` retu
 the current plan and plans when there is none: a new command, all actions given, or the arm not where
 the last action left it.
 Only the observation is used: images, cameras, command, joints, robot base and furniture boxes.
-
-Import this module before an offscreen renderer exists (e.g. before ``gym.make``): it loads open_clip,
-whose torch import chain (torchvision -> torch._dynamo -> triton) crashes once an EGL context is current.
 """
 from __future__ import annotations
 
@@ -37,7 +34,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from defcorn_agent.grounding.clip import load_clip  # first: see the module docstring
+from defcorn_agent.grounding.clip import load_clip
 from defcorn_agent.grounding.commands import CommandError, ParsedCommand, check_vocabulary, parse_command
 from defcorn_agent.grounding.ground import GroundedCommand, GroundingConfig, GroundingError, ground_command
 from defcorn_agent.perception import DefPerception, Hypotheses, PerceptionConfig

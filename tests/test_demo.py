@@ -3,10 +3,10 @@ import json
 import subprocess
 import sys
 
-from defcorn_agent.demo import DemoConfig, DemoError, run_demo, scene_command  # first: loads open_clip (torch)
-
 import gymnasium as gym
 import pytest
+
+from defcorn_agent.demo import DemoConfig, DemoError, run_demo, scene_command
 
 REPORT = ("report.md", "summary.json", "views.png", "estimate.png", "grounding.png", "outcome.png")
 

@@ -202,3 +202,23 @@ def test_value_path_equals_attention_when_all_tokens_agree():
         pooled = model.encode_image(x)
     assert dense.shape == (1, 4, 4, 32)
     torch.testing.assert_close(dense.reshape(16, 32), pooled.expand(16, 32), rtol=1e-4, atol=1e-5)
+
+
+def test_clip_loads_after_an_env_rendered_with_mesa():
+    """Mesa's llvmpipe loads its libLLVM when an env renders; triton's LLVM beside it crashed the process
+    when open_clip (torch -> triton) was imported afterwards. A fresh process renders first here."""
+    import subprocess
+    import sys
+
+    script = ("import gymnasium as gym, defcorn_env\n"
+              "env = gym.make('defcorn/PickPlace-v0', num_views=2, height=32, width=32, num_objects=1,"
+              " scene_kind='table').unwrapped\n"
+              "env.reset(seed=0)\n"
+              "mesa = any('libLLVM' in line for line in open('/proc/self/maps'))\n"
+              "from defcorn_agent.grounding import clip\n"
+              "import torch\n"
+              "print('mesa' if mesa else 'no-mesa', clip.load_clip().encode_text(['the can']).shape[0],"
+              " torch.ones(2).sum().item())\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split()[1:] == ["1", "2.0"], done.stdout

@@ -24,6 +24,7 @@ from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
 from defcorn_agent.estimator.losses import create_train_state, make_train_step
 from defcorn_agent.parallel import DataParallel, to_host
+from defcorn_agent.throughput import StepClock
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +66,8 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
                     config: EstimatorConfig | None = None, train: EstimatorTrainConfig = EstimatorTrainConfig(),
                     oricorn_weights: str | Path | None = None, progress: bool = True,
                     dp: DataParallel | None = None, init_weights: str | Path | None = None) -> dict:
-    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary.
+    """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint; returns a summary
+    (steps, seconds, the first step's seconds with the compile, scenes/s after it: ``throughput.StepClock``).
 
     ``train.batch_size`` is the global batch, split over ``dp`` (default: every device of every process);
     only process 0 writes the checkpoint and metrics. ``init_weights``: an estimator weights folder
@@ -110,12 +112,14 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
                                 oricorn_config, seed=train.seed + step, dp=dp)
     key = jax.random.PRNGKey(train.seed + 1)
     first, metrics_row = step, {}
-    start = last_ckpt = time.perf_counter()
+    clock = StepClock()
+    start = last_ckpt = clock.start
     with (workdir / "metrics.jsonl" if dp.is_main else Path(os.devnull)).open("a") as log, \
             tqdm(desc=f"DEF ({config.variant})", unit="step", initial=step, total=max_steps,
                  disable=not (progress and dp.is_main)) as bar:
         while (max_steps is None or step < max_steps) and not dp.agree(time.perf_counter() - start >= 60 * minutes):
             state, metrics = train_step(state, next(batches), dp.replicate(jax.random.fold_in(key, step)))
+            clock.tick(metrics)
             step += 1
             bar.update(1)
             if step % train.log_every == 0 or step == max_steps:
@@ -127,11 +131,10 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
                 if dp.is_main:
                     save(ckpt, to_host(state), meta_config, step)
                 last_ckpt = time.perf_counter()
-    seconds = time.perf_counter() - start
+    timing = clock.summary(train.batch_size, "scenes", state)
     if dp.is_main:
         save(ckpt, to_host(state), meta_config, step)
-    return {"step": step, "steps_this_run": step - first, "seconds": seconds,
-            "scenes_per_s": (step - first) * train.batch_size / max(seconds, 1e-9), "last_metrics": metrics_row}
+    return {"step": step, "steps_this_run": step - first, **timing, "last_metrics": metrics_row}
 
 
 def _config_from_meta(folder: Path) -> EstimatorConfig:

@@ -19,10 +19,26 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+
+def _triton_would_crash() -> bool:
+    """Whether importing triton would crash this process: its LLVM clashes with the libLLVM that Mesa's
+    llvmpipe (software EGL / OSMesa rendering) loads, and the import segfaults once that is in memory."""
+    if "triton" in sys.modules or not os.path.exists("/proc/self/maps"):
+        return False
+    with open("/proc/self/maps") as maps:
+        return any("libLLVM" in line for line in maps)
+
+
+if _triton_would_crash():
+    # open_clip -> torchvision -> torch._dynamo imports triton when it can; torch runs without it (only
+    # torch.compile's GPU kernels need it, and nothing here compiles).
+    sys.modules["triton"] = None
 
 try:
     import open_clip

@@ -27,6 +27,7 @@ from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
 from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.parallel import DataParallel, to_host
+from defcorn_agent.throughput import StepClock
 
 #: Accuracies of the official oriCORN after about a week on one RTX 3090, and this project's targets.
 OFFICIAL_REFERENCE = {"occ_acc": 0.845, "col_acc": 0.905, "ray_acc": 0.965}
@@ -149,8 +150,9 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     parameters, with a fresh optimiser; ignored when the work folder holds a checkpoint (that is resumed).
 
     ``config.batch_size`` is the global batch, split over ``dp`` (default: every device of every
-    process); only process 0 writes the checkpoint and metrics. Returns a summary: steps, pairs/s
-    (global), the last training metrics and the held-out evaluation.
+    process); only process 0 writes the checkpoint and metrics. Returns a summary: steps, seconds,
+    the first step's seconds (with the compile), pairs/s after it (global, ``throughput.StepClock``),
+    the last training metrics and the held-out evaluation.
     """
     from tqdm import tqdm
 
@@ -173,18 +175,19 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
             log.write(json.dumps({"kind": kind, "step": step, "time": time.time(), **values}) + "\n")
             log.flush()
 
-    start = last_ckpt = time.perf_counter()
+    clock = StepClock()
+    start = last_ckpt = clock.start
     first_step, train_metrics, evaluation = step, {}, {}
     bar = tqdm(desc="oriCORN pre-training", unit="step", initial=step, total=max_steps,
                disable=not (progress and dp.is_main))
     while (max_steps is None or step < max_steps) and not dp.agree(time.perf_counter() - start >= 60 * minutes):
         state, metrics = step_fn(state, next(batches))
+        clock.tick(metrics)
         step += 1
         bar.update(1)
         if step % config.log_every == 0:
             train_metrics = {k: float(v) for k, v in to_host(metrics).items()}
-            rate = (step - first_step) * config.batch_size / (time.perf_counter() - start)
-            record("train", {**train_metrics, "pairs_per_s": rate})
+            record("train", {**train_metrics, "pairs_per_s": clock.rate(config.batch_size)})
             bar.set_postfix(loss=f"{train_metrics['loss']:.3f}", occ=f"{train_metrics['occ_acc']:.3f}",
                             col=f"{train_metrics['col_acc']:.3f}")
         if eval_set and step % config.eval_every == 0:
@@ -195,13 +198,12 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
                 save(ckpt, to_host(state), meta_config, step)
             last_ckpt = time.perf_counter()
     bar.close()
-    seconds = time.perf_counter() - start
+    timing = clock.summary(config.batch_size, "pairs", state)
     evaluation = evaluate(state.params, model_config, eval_set)
     if evaluation:
         record("eval", evaluation)
     if dp.is_main:
         save(ckpt, to_host(state), meta_config, step, eval=evaluation)
         log.close()
-    return {"step": step, "steps_this_run": step - first_step, "seconds": seconds,
-            "pairs_per_s": (step - first_step) * config.batch_size / max(seconds, 1e-9),
-            "train": train_metrics, "eval_test_split": evaluation}
+    return {"step": step, "steps_this_run": step - first_step, **timing, "train": train_metrics,
+            "eval_test_split": evaluation}
