@@ -17,17 +17,6 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pytest  # noqa: E402
 
-# The slowest files (``pytest --durations=0`` on 2 cores, 2026-12-18: 140-50 s each) run first, so that
-# under ``-n 2 --dist loadfile`` the short files fill the end instead of one worker waiting on the other.
-SLOW_FILES = ("test_parallel.py", "test_estimator_train.py", "test_planning_motion.py", "test_grounding_shipped.py",
-              "test_planning_evaluate.py", "test_datagen_pairs.py", "test_planning_collision.py",
-              "test_oricorn_pretrain.py", "test_planning_orion.py", "test_pickplace_eval.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(SLOW_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable: file order kept otherwise
-
 
 @pytest.fixture(scope="session")
 def small_agent_config():
