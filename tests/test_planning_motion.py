@@ -9,7 +9,7 @@ from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
 from defcorn_agent.planning.collision import CollisionChecker, make_obstacles
 from defcorn_agent.planning.errors import NoPathError, PlanningInputError
 from defcorn_agent.planning.latent_robot import build_latent_robot
-from defcorn_agent.planning.motion import MotionConfig, interpolate, plan_motion
+from defcorn_agent.planning.motion import MotionConfig, free_prefix, interpolate, plan_motion, segments_free
 from defcorn_agent.planning.scene import oracle_states, split_boxes, true_objects
 from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS, densify
 from defcorn_env.tasks.reach import robot_contacts
@@ -46,6 +46,34 @@ def test_an_endpoint_the_checker_rejects_is_escaped_or_reported():
     assert not blob(nodes[np.linalg.norm(nodes - inside, axis=1) > 0.2]).any()
     with pytest.raises(PlanningInputError, match="start"):
         plan_motion(wall, inside, GOAL, MotionConfig(endpoint_escape=0.0))
+
+
+class Counted:
+    """The wall, counting the configurations it is asked about."""
+
+    def __init__(self):
+        self.checked = 0
+
+    def __call__(self, qs):
+        self.checked += len(qs)
+        return wall(qs)
+
+
+@pytest.mark.parametrize("stride", [2, 8, 1000])
+def test_coarse_to_fine_checks_give_the_answers_of_checking_in_order(stride):
+    rng = np.random.default_rng(0)
+    ends = [(rng.uniform(-1.2, 1.2, 7), rng.uniform(-1.2, 1.2, 7)) for _ in range(40)]
+    ends += [(START, GOAL), (GOAL, START), (START, START + 0.01), (START, START)]
+    in_order, coarse = Counted(), Counted()
+    for a, b in ends:
+        np.testing.assert_array_equal(free_prefix(coarse, a, b, 0.02, 16, stride), free_prefix(in_order, a, b, 0.02, 16))
+    np.testing.assert_array_equal(segments_free(coarse, ends, 0.02, stride), segments_free(in_order, ends, 0.02))
+    assert 0 < segments_free(in_order, ends, 0.02).sum() < len(ends)  # both kinds of segment were asked about
+    blocked, order = Counted(), Counted()  # a segment through the wall is rejected by the coarse pass alone
+    assert not segments_free(blocked, [(GOAL, START)], 0.02, 8)[0] and not segments_free(order, [(GOAL, START)], 0.02)[0]
+    assert (blocked.checked, order.checked) == (13, 100)  # every 8th of the 100 configurations, and the last
+    with pytest.raises(PlanningInputError, match="coarse_stride"):
+        MotionConfig(coarse_stride=0)
 
 
 def test_errors():

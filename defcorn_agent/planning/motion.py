@@ -1,8 +1,16 @@
 """RRT-Connect in joint space with batched edge checks, then shortcutting.
 
 Every edge is checked at configurations at most ``resolution`` rad apart (in the largest joint),
-all in one checker call: a connect step checks its whole segment at once and keeps the
-collision-free prefix. The checker is any ``(Q, 7) -> (Q,) bool`` (True = collision), e.g. the
+coarse to fine: first every ``coarse_stride``-th of them, in one checker call, then the others up
+to the first coarse collision, ``batch`` at a time. An edge blocked near its end thus costs a
+fraction of its configurations, and the answers are those of checking every configuration in
+order: an extend or connect step keeps the collision-free prefix, a shortcut the free segments.
+On the CPU, where a call costs about its number of configurations, a coarse pass of every 8th
+(``CPU_COARSE_STRIDE``) cut the configurations checked 2.8x and the planning time 1.6x on
+MotionPlan-v0 seeds 0-5 (the same paths; ``benchmarks/motion_checks.py``). It doubles the calls, and
+on an accelerator, where a call of 1 or 64 configurations costs about the same, the calls are what
+costs: there edges are checked in order by default (not measured there yet).
+The checker is any ``(Q, 7) -> (Q,) bool`` (True = collision), e.g. the
 latent ``CollisionChecker`` or the DEF-oriON baseline. Shortcutting: greedily from the start, the
 farthest waypoint reachable in a straight collision-free line (all candidates in one call), then
 random pairs, a batch per round. The start (where the robot is) and the goal (given by the task)
@@ -14,14 +22,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import jax
 import numpy as np
 
 from defcorn_agent.planning.errors import NoPathError, PlanningInputError
 from defcorn_env import robot
 
 Checker = Callable[[np.ndarray], np.ndarray]
+CPU_COARSE_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -30,6 +40,8 @@ class MotionConfig:
 
     resolution: float = 0.02  # largest joint step between checked configurations
     batch: int = 64  # configurations per checker call along one edge (a multiple of the checker's chunk)
+    coarse_stride: int | None = None  # edges checked at every coarse_stride-th configuration first (1: in
+    # order); None: CPU_COARSE_STRIDE on the CPU, 1 on an accelerator (module docstring)
     extend_step: float = 0.6  # L2 length of an extend step towards a sample
     max_iters: int = 3000
     max_seconds: float = 60.0
@@ -37,6 +49,10 @@ class MotionConfig:
     shortcut_batch: int = 4
     endpoint_escape: float = 0.2  # 0: raise when the checker says start or goal collides
     seed: int = 0
+
+    def __post_init__(self):
+        if self.resolution <= 0 or self.batch < 1 or (self.coarse_stride is not None and self.coarse_stride < 1):
+            raise PlanningInputError(f"need resolution > 0, batch >= 1 and coarse_stride >= 1, got {self}")
 
 
 @dataclass(frozen=True)
@@ -89,23 +105,54 @@ class _Counter:
         return hit
 
 
-def free_prefix(check: Checker, a: np.ndarray, b: np.ndarray, resolution: float, batch: int) -> np.ndarray:
-    """The last collision-free configuration of the straight segment a -> b (a itself is assumed free),
-    checked ``batch`` configurations per call from a onwards; equals b when the whole segment is free."""
-    qs = interpolate(a, b, resolution)
-    for lo in range(1, len(qs), batch):
-        hit = check(qs[lo:lo + batch])
+def _coarse(n: int, stride: int) -> np.ndarray:
+    """Indices of the coarse pass over n configurations: every stride-th, the last one included."""
+    return np.unique(np.append(np.arange(stride - 1, n, stride), n - 1)) if n else np.zeros(0, int)
+
+
+def free_prefix(check: Checker, a: np.ndarray, b: np.ndarray, resolution: float, batch: int,
+                stride: int = 1) -> np.ndarray:
+    """The last collision-free configuration of the straight segment a -> b (a itself is assumed free);
+    equals b when the whole segment is free. Coarse to fine: every ``stride``-th configuration first,
+    then the others before the first coarse hit, ``batch`` per call from a onwards."""
+    qs = interpolate(a, b, resolution)[1:]
+    end = len(qs)                                              # the first configuration known to collide
+    if stride > 1 and end > stride:
+        coarse = _coarse(end, stride)
+        hit = check(qs[coarse])
+        end = int(coarse[np.argmax(hit)]) if hit.any() else end
+        fine = np.setdiff1d(np.arange(end), coarse)
+    else:
+        fine = np.arange(end)
+    for lo in range(0, len(fine), batch):
+        part = fine[lo:lo + batch]
+        hit = check(qs[part])
         if hit.any():
-            return qs[lo + int(np.argmax(hit)) - 1]
-    return b
+            end = int(part[np.argmax(hit)])
+            break
+    if end == len(qs):
+        return b
+    return qs[end - 1] if end else a
 
 
-def segments_free(check: Checker, pairs: list[tuple[np.ndarray, np.ndarray]], resolution: float) -> np.ndarray:
-    """Whether each straight segment (a, b) is collision-free, all checked in one call (len(pairs),)."""
+def segments_free(check: Checker, pairs: list[tuple[np.ndarray, np.ndarray]], resolution: float,
+                  stride: int = 1) -> np.ndarray:
+    """Whether each straight segment (a, b) is collision-free (len(pairs),): every ``stride``-th
+    configuration of all of them in one call, then the others of the segments still free in another."""
     chunks = [interpolate(a, b, resolution)[1:] for a, b in pairs]
-    hit = check(np.concatenate(chunks))
-    bounds = np.cumsum([0] + [len(c) for c in chunks])
-    return np.array([not hit[s:e].any() for s, e in zip(bounds[:-1], bounds[1:])])
+    free = np.ones(len(chunks), bool)
+    coarse = [_coarse(len(c), stride) if stride > 1 else np.zeros(0, int) for c in chunks]
+    for stage in ("coarse", "fine"):
+        pick = [(i, idx if stage == "coarse" else np.setdiff1d(np.arange(len(chunks[i])), idx))
+                for i, idx in enumerate(coarse) if free[i]]
+        pick = [(i, idx) for i, idx in pick if len(idx)]
+        if not pick:
+            continue
+        hit = check(np.concatenate([chunks[i][idx] for i, idx in pick]))
+        bounds = np.cumsum([0] + [len(idx) for _, idx in pick])
+        for (i, _), s, e in zip(pick, bounds[:-1], bounds[1:]):
+            free[i] = not hit[s:e].any()
+    return free
 
 
 class _Tree:
@@ -141,7 +188,8 @@ def shortcut(check: Checker, path: np.ndarray, config: MotionConfig, rng: np.ran
         far = np.arange(len(path) - 1, i + 1, -1)          # candidates, farthest first, shortcut_batch a call
         j = i + 1
         for part in np.array_split(far, max(1, -(-len(far) // config.shortcut_batch))):
-            ok = segments_free(check, [(path[i], path[k]) for k in part], config.resolution) if len(part) else ()
+            ok = segments_free(check, [(path[i], path[k]) for k in part], config.resolution,
+                               config.coarse_stride) if len(part) else ()
             if np.any(ok):
                 j = int(part[np.argmax(ok)])
                 break
@@ -159,7 +207,7 @@ def shortcut(check: Checker, path: np.ndarray, config: MotionConfig, rng: np.ran
         t = rng.random((len(seg), 2))
         qa = path[seg[:, 0]] + t[:, :1] * (path[seg[:, 0] + 1] - path[seg[:, 0]])
         qb = path[seg[:, 1]] + t[:, 1:] * (path[seg[:, 1] + 1] - path[seg[:, 1]])
-        ok = segments_free(check, list(zip(qa, qb)), config.resolution)
+        ok = segments_free(check, list(zip(qa, qb)), config.resolution, config.coarse_stride)
         if not ok.any():
             continue
         old = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -178,6 +226,8 @@ def plan_motion(checker: Checker, start, goal, config: MotionConfig | None = Non
     in collision), NoPathError when no path is found within ``max_iters`` / ``max_seconds``.
     """
     config = config or MotionConfig()
+    if config.coarse_stride is None:
+        config = replace(config, coarse_stride=CPU_COARSE_STRIDE if jax.default_backend() == "cpu" else 1)
     ranges = robot.arm_joint_ranges() if joint_ranges is None else np.asarray(joint_ranges)
     lo, hi = ranges[:, 0], ranges[:, 1]
     start, goal = (np.asarray(x, np.float64).reshape(-1) for x in (start, goal))
@@ -192,7 +242,7 @@ def plan_motion(checker: Checker, start, goal, config: MotionConfig | None = Non
     check.escape, check.radius = [q for q, h in zip((start, goal), hit) if h], config.endpoint_escape
     rng = np.random.default_rng(config.seed)
     done = lambda path, it: _finish(check, path, it, clock, config, rng, tuple(bool(h) for h in hit))  # noqa: E731
-    if np.array_equal(free_prefix(check, start, goal, config.resolution, config.batch), goal):
+    if np.array_equal(free_prefix(check, start, goal, config.resolution, config.batch, config.coarse_stride), goal):
         return done(np.stack([start, goal]), 0)
     trees = (_Tree(start), _Tree(goal))
     for it in range(1, config.max_iters + 1):
@@ -202,13 +252,14 @@ def plan_motion(checker: Checker, start, goal, config: MotionConfig | None = Non
         sample = rng.uniform(lo, hi)
         near = grow.nearest(sample)
         q_new = free_prefix(check, grow.nodes[near], _steer(grow.nodes[near], sample, config.extend_step),
-                            config.resolution, config.batch)
+                            config.resolution, config.batch, config.coarse_stride)
         if np.allclose(q_new, grow.nodes[near]):
             continue
         new = grow.add(q_new, near)
         # Connect: the other tree's nearest node heads straight for q_new as far as it is free.
         near_other = other.nearest(q_new)
-        reached = free_prefix(check, other.nodes[near_other], q_new, config.resolution, config.batch)
+        reached = free_prefix(check, other.nodes[near_other], q_new, config.resolution, config.batch,
+                              config.coarse_stride)
         if np.allclose(reached, other.nodes[near_other]):
             continue
         joined = other.add(reached, near_other)
