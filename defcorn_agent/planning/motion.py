@@ -2,9 +2,9 @@
 
 Every edge is checked at configurations at most ``resolution`` rad apart (in the largest joint),
 coarse to fine: first every ``coarse_stride``-th of them, in one checker call, then the others up
-to the first coarse collision, ``batch`` at a time. An edge blocked near its end thus costs a
-fraction of its configurations, and the answers are those of checking every configuration in
-order: an extend or connect step keeps the collision-free prefix, a shortcut the free segments.
+to the first coarse collision, ``batch`` at a time. A blocked shortcut thus costs about a
+``coarse_stride``-th of its configurations, an extend step those before its first collision and the
+coarse ones, and the answers are those of checking every configuration in order: an extend or connect step keeps the collision-free prefix, a shortcut the free segments.
 On the CPU, where a call costs about its number of configurations, a coarse pass of every 8th
 (``CPU_COARSE_STRIDE``) cut the configurations checked 2.8x and the planning time 1.6x on
 MotionPlan-v0 seeds 0-5 (the same paths; ``benchmarks/motion_checks.py``). It doubles the calls, and
