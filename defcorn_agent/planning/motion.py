@@ -2,14 +2,16 @@
 
 Every edge is checked at configurations at most ``resolution`` rad apart (in the largest joint),
 coarse to fine: first every ``coarse_stride``-th of them, in one checker call, then the others up
-to the first coarse collision, ``batch`` at a time. A blocked shortcut thus costs about a
-``coarse_stride``-th of its configurations, an extend step those before its first collision and the
-coarse ones, and the answers are those of checking every configuration in order: an extend or connect step keeps the collision-free prefix, a shortcut the free segments.
-On the CPU, where a call costs about its number of configurations, a coarse pass of every 8th
-(``CPU_COARSE_STRIDE``) cut the configurations checked 2.8x and the planning time 1.6x on
-MotionPlan-v0 seeds 0-5 (the same paths; ``benchmarks/motion_checks.py``). It doubles the calls, and
-on an accelerator, where a call of 1 or 64 configurations costs about the same, the calls are what
-costs: there edges are checked in order by default (not measured there yet).
+to the first coarse collision, ``batch`` at a time (an edge of at most ``coarse_stride`` of them
+is checked in order). A blocked shortcut thus costs about a ``coarse_stride``-th of its
+configurations, an extend step those before its first collision and the coarse ones, and the
+answers are those of checking every configuration in order: an extend or connect step keeps the
+collision-free prefix, a shortcut the free segments. On the CPU, where a call costs about its number
+of configurations, a coarse pass of every 8th (``CPU_COARSE_STRIDE``) cut the configurations checked
+2.8x and the planning time 1.6x on MotionPlan-v0 seeds 0-5 (the same paths;
+``benchmarks/motion_checks.py``). It doubles the calls, and on an accelerator, where a call of 1 or
+64 configurations costs about the same, the calls are what costs: there edges are checked in order
+by default (not measured there yet).
 The checker is any ``(Q, 7) -> (Q,) bool`` (True = collision), e.g. the
 latent ``CollisionChecker`` or the DEF-oriON baseline. Shortcutting: greedily from the start, the
 farthest waypoint reachable in a straight collision-free line (all candidates in one call), then
@@ -106,8 +108,11 @@ class _Counter:
 
 
 def _coarse(n: int, stride: int) -> np.ndarray:
-    """Indices of the coarse pass over n configurations: every stride-th, the last one included."""
-    return np.unique(np.append(np.arange(stride - 1, n, stride), n - 1)) if n else np.zeros(0, int)
+    """Indices of the coarse pass over n configurations: every stride-th, the last one included; none when
+    stride is 1 or the edge is no longer than a stride (it is checked in order)."""
+    if stride <= 1 or n <= stride:
+        return np.zeros(0, int)
+    return np.unique(np.append(np.arange(stride - 1, n, stride), n - 1))
 
 
 def free_prefix(check: Checker, a: np.ndarray, b: np.ndarray, resolution: float, batch: int,
@@ -116,14 +121,10 @@ def free_prefix(check: Checker, a: np.ndarray, b: np.ndarray, resolution: float,
     equals b when the whole segment is free. Coarse to fine: every ``stride``-th configuration first,
     then the others before the first coarse hit, ``batch`` per call from a onwards."""
     qs = interpolate(a, b, resolution)[1:]
-    end = len(qs)                                              # the first configuration known to collide
-    if stride > 1 and end > stride:
-        coarse = _coarse(end, stride)
-        hit = check(qs[coarse])
-        end = int(coarse[np.argmax(hit)]) if hit.any() else end
-        fine = np.setdiff1d(np.arange(end), coarse)
-    else:
-        fine = np.arange(end)
+    coarse = _coarse(len(qs), stride)
+    hit = check(qs[coarse]) if len(coarse) else np.zeros(0, bool)
+    end = int(coarse[np.argmax(hit)]) if hit.any() else len(qs)  # the first configuration known to collide
+    fine = np.setdiff1d(np.arange(end), coarse)
     for lo in range(0, len(fine), batch):
         part = fine[lo:lo + batch]
         hit = check(qs[part])
@@ -140,18 +141,17 @@ def segments_free(check: Checker, pairs: list[tuple[np.ndarray, np.ndarray]], re
     """Whether each straight segment (a, b) is collision-free (len(pairs),): every ``stride``-th
     configuration of all of them in one call, then the others of the segments still free in another."""
     chunks = [interpolate(a, b, resolution)[1:] for a, b in pairs]
+    coarse = [_coarse(len(c), stride) for c in chunks]
+    fine = [np.setdiff1d(np.arange(len(c)), idx) for c, idx in zip(chunks, coarse)]
     free = np.ones(len(chunks), bool)
-    coarse = [_coarse(len(c), stride) if stride > 1 else np.zeros(0, int) for c in chunks]
-    for stage in ("coarse", "fine"):
-        pick = [(i, idx if stage == "coarse" else np.setdiff1d(np.arange(len(chunks[i])), idx))
-                for i, idx in enumerate(coarse) if free[i]]
-        pick = [(i, idx) for i, idx in pick if len(idx)]
-        if not pick:
+    for picks in (coarse, fine):
+        todo = [i for i in range(len(chunks)) if free[i] and len(picks[i])]
+        if not todo:
             continue
-        hit = check(np.concatenate([chunks[i][idx] for i, idx in pick]))
-        bounds = np.cumsum([0] + [len(idx) for _, idx in pick])
-        for (i, _), s, e in zip(pick, bounds[:-1], bounds[1:]):
-            free[i] = not hit[s:e].any()
+        hit = check(np.concatenate([chunks[i][picks[i]] for i in todo]))
+        bounds = np.cumsum([0] + [len(picks[i]) for i in todo])
+        for i, lo, hi in zip(todo, bounds[:-1], bounds[1:]):
+            free[i] = not hit[lo:hi].any()
     return free
 
 
