@@ -12,6 +12,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -31,15 +32,27 @@ def _child(call: str, devices: int = 2, timeout: float = 600, wait: bool = True)
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
     env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests"), os.environ.get("PYTHONPATH", "")])}
+    # Output goes to files, not pipes: a child blocked on a full pipe would stall its peer in a collective.
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
     proc = subprocess.Popen([sys.executable, "-c", f"import test_parallel as t; t.{call}"], env=env, cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=out, stderr=err, text=True)
+    proc.logs = (out, err)
     return _finish(proc, timeout) if wait else proc
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 600) -> str:
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == 0, f"child failed ({proc.returncode}):\n{err[-6000:]}"
-    return out
+    """Wait for a ``_child`` process; its stdout, after asserting it succeeded (else its stderr's end)."""
+    proc.wait(timeout=timeout)
+    stdout, stderr = (_drain(stream) for stream in proc.logs)
+    assert proc.returncode == 0, f"child failed ({proc.returncode}):\n{stderr[-6000:]}"
+    return stdout
+
+
+def _drain(stream) -> str:
+    stream.seek(0)
+    text = stream.read()
+    stream.close()
+    return text
 
 
 # ------------------------------------------------------------------------------ shared by the children
