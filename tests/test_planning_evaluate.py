@@ -43,6 +43,7 @@ def test_grasp_benchmark_records_failures_by_kind(params):
     (category, (successes, scenes)), = row["by_category"].items()
     assert scenes == 1 and successes == row["success"] and category in CATEGORIES
     assert row["outcomes"] == {"0": "success" if row["success"] else next(iter(row["failures"]))}
+    assert row["categories"] == {"0": category}
     assert out["grasp_config"]["lift"] >= 0.5
 
 

@@ -92,7 +92,8 @@ def _obstacles(scene: SceneStates, boxes: np.ndarray):
 
 def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
     """Success rate and means over scenes; time means leave out the first scene (compilation). ``outcomes``: each
-    scene's seed -> "success" or its failure (for paired comparisons of two runs)."""
+    scene's seed -> "success" or its failure (for paired comparisons of two runs); grasp rows also give
+    ``categories``: seed -> the target's category."""
     timed = rows[1:] or rows
     out = {"scenes": len(rows), "success": float(np.mean([r["success"] for r in rows])) if rows else float("nan")}
     for key in keys:
@@ -105,9 +106,10 @@ def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
     out["failures"] = failures
     out["outcomes"] = {str(r["seed"]): r.get("failure") or "success" for r in rows if "seed" in r}
     categories = sorted({r["category"] for r in rows if "category" in r})
-    if categories:  # grasp: successes / scenes by the target's category
+    if categories:  # grasp: successes / scenes by the target's category, and each scene's target category
         out["by_category"] = {c: [sum(r["success"] for r in rows if r.get("category") == c),
                                   sum(r.get("category") == c for r in rows)] for c in categories}
+        out["categories"] = {str(r["seed"]): r["category"] for r in rows if "seed" in r and "category" in r}
     return out
 
 
