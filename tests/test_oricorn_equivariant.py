@@ -95,3 +95,15 @@ def test_layers_are_equivariant():
     assert out.shape == (8, 3) and float(jnp.abs(out).max()) > 1e-3
     for r in _rotations(3, 7):
         np.testing.assert_allclose(apply(params, v @ r.T), wigner(r) @ out, atol=1e-5)
+
+
+def test_neighbour_mean_lift_is_the_mean_of_the_lifts():
+    """FERLift(neighbour_mean=True) takes the mean before the radial function's last layer (never
+    forming the per-neighbour lifts): it must equal the mean of the per-neighbour lifts."""
+    offsets = jax.random.normal(jax.random.PRNGKey(8), (10, 5, 3)) * 0.05      # (N, K, 3)
+    lift = FERLift(6, 8, 0.1)
+    params = lift.init(jax.random.PRNGKey(9), offsets, neighbour_mean=True)
+    mean_first = lift.apply(params, offsets, neighbour_mean=True)                # (N, 8, 6)
+    each = lift.apply(params, offsets)                                           # (N, K, 8, 6)
+    assert mean_first.shape == (10, 8, 6) and float(jnp.abs(mean_first).max()) > 1e-3
+    np.testing.assert_allclose(mean_first, each.mean(axis=1), atol=1e-6)

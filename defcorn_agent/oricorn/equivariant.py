@@ -17,7 +17,6 @@ import numpy as np
 # (TF32) an H100 re-encoded a rotated cloud 3e-2 (relative) away from the rotated z, vs 1e-5.
 EXACT = jax.lax.Precision.HIGHEST
 BLOCKS = (slice(0, 3), slice(3, 8))
-ROW_DEGREE = np.array([0, 0, 0, 1, 1, 1, 1, 1])  # index of each row's block in BLOCKS
 
 _S2, _S6 = np.sqrt(0.5), np.sqrt(1.0 / 6.0)
 # Orthonormal (Frobenius) basis of symmetric traceless 3x3 matrices, in the order of Y2.
@@ -100,16 +99,16 @@ def block_norms(x: jax.Array, eps: float = 1e-6) -> jax.Array:
     return jnp.sqrt(sq + eps * eps).reshape(sq.shape[:-2] + (-1,))
 
 
-def fer_lift(y: jax.Array, g: jax.Array, neighbour_mean: bool = False) -> jax.Array:
-    """FER lift [Y1 (x) g1, Y2 (x) g2]: y (..., 8), g (..., 2, C) -> (..., 8, C).
+def fer_lift(y: jax.Array, g: jax.Array) -> jax.Array:
+    """FER lift [Y1 (x) g1, Y2 (x) g2]: y (..., 8), g (..., 2, C) -> (..., 8, C)."""
+    return jnp.concatenate([jnp.einsum("...f,...c->...fc", y[..., s], g[..., l, :], precision=EXACT)
+                            for l, s in enumerate(BLOCKS)], axis=-2)
 
-    With ``neighbour_mean`` the inputs carry a neighbour axis, y (..., K, 8), g (..., K, 2, C), and
-    the mean over it is taken inside the contraction (the (..., K, 8, C) product is never formed).
-    """
-    sub = "...kf,...kc->...fc" if neighbour_mean else "...f,...c->...fc"
-    out = jnp.concatenate([jnp.einsum(sub, y[..., s], g[..., l, :], precision=EXACT) for l, s in enumerate(BLOCKS)],
-                          axis=-2)
-    return out / y.shape[-2] if neighbour_mean else out
+
+def scale_blocks(x: jax.Array, scale: jax.Array) -> jax.Array:
+    """Each block's rows of x (..., F, C) times that block's row of scale (..., 2, C), by broadcasting
+    (a gather of the scale rows would make the backward pass a scatter-add)."""
+    return jnp.concatenate([x[..., s, :] * scale[..., l:l + 1, :] for l, s in enumerate(BLOCKS)], axis=-2)
 
 
 def vn_norm(x: jax.Array, eps: float = 1e-6) -> jax.Array:
@@ -122,8 +121,40 @@ def vn_linear(features: int, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, use_bias=False, precision=EXACT, name=name)
 
 
+class RadialOut(nn.Module):
+    """The last (linear) layer of FERLift's radial function, with the lift and the neighbour mean.
+
+    Holds the parameters of ``nn.Dense(2 C)`` (kernel (H, 2C), bias (2C,)). Without a neighbour axis:
+    fer_lift(y, h W + b). With one, y (..., K, 8), h (..., K, H): the mean over K is taken before the
+    layer, mean_k Y_l(k) (x) h_k W_l + mean_k Y_l(k) (x) b_l, which is the same sum without ever
+    forming the (..., K, 2C) radial outputs.
+    """
+
+    channels: int
+
+    @nn.compact
+    def __call__(self, y: jax.Array, h: jax.Array, neighbour_mean: bool) -> jax.Array:
+        c = self.channels
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (h.shape[-1], 2 * c))
+        bias = self.param("bias", nn.initializers.zeros_init(), (2 * c,))
+        if not neighbour_mean:
+            g = jnp.matmul(h, kernel) + bias
+            return fer_lift(y, g.reshape(g.shape[:-1] + (2, c)))
+        k = y.shape[-2]
+        blocks = []
+        for l, s in enumerate(BLOCKS):
+            yh = jnp.einsum("...kf,...kh->...fh", y[..., s], h, precision=EXACT) / k     # (..., dim_l, H)
+            y_mean = jnp.mean(y[..., s], axis=-2)                                            # (..., dim_l)
+            blocks.append(jnp.matmul(yh, kernel[:, l * c:(l + 1) * c], precision=EXACT)
+                          + y_mean[..., None] * bias[l * c:(l + 1) * c])
+        return jnp.concatenate(blocks, axis=-2)
+
+
 class FERLift(nn.Module):
-    """Lift 3-vectors x (..., 3) to (..., 8, C): [Y1(x^), Y2(x^)] scaled by a learned g(|x|) per block."""
+    """Lift 3-vectors x (..., 3) to (..., 8, C): [Y1(x^), Y2(x^)] scaled by a learned g(|x|) per block.
+
+    With ``neighbour_mean`` x carries a neighbour axis, (..., K, 3), and the mean lift over it comes out.
+    """
 
     channels: int
     hidden: int
@@ -132,8 +163,8 @@ class FERLift(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, neighbour_mean: bool = False) -> jax.Array:
         r = safe_norm(x)[..., None] / self.length_scale
-        g = nn.Dense(2 * self.channels)(nn.silu(nn.Dense(self.hidden)(r)))
-        return fer_lift(spherical_harmonics(x), g.reshape(g.shape[:-1] + (2, self.channels)), neighbour_mean)
+        h = nn.silu(nn.Dense(self.hidden, name="Dense_1")(r))  # the names of the weights trained before RadialOut
+        return RadialOut(self.channels, name="Dense_0")(spherical_harmonics(x), h, neighbour_mean)
 
 
 class VNGate(nn.Module):
@@ -143,7 +174,7 @@ class VNGate(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
         gate = nn.sigmoid(nn.Dense(2 * c)(block_norms(x)))
-        return x * gate.reshape(gate.shape[:-1] + (2, c))[..., ROW_DEGREE, :]
+        return scale_blocks(x, gate.reshape(gate.shape[:-1] + (2, c)))
 
 
 class VNResBlock(nn.Module):
