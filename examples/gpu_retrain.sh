@@ -3,10 +3,12 @@
 # targets. Run it through examples/gpu_job.sh:
 #   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_retrain.sh "$OUT" 560
 # Stages (minutes from the environment, defaults in brackets):
-#   0. oriCORN from INIT_ORICORN [assets/oricorn] ("" = random) for ORICORN_MINUTES [10.5], alone on the
-#      GPU; beside it on the CPUs the estimator's TEST scenes and TRAIN scenes (WORKERS [12]). The new
-#      weights then replace assets/oricorn in this copy of the project (the GPU host's), and their
-#      held-out accuracy, the collision benchmark and the estimation ceiling are measured.
+#   0. benchmarks/train_throughput.py for oriCORN (pairs/s with online generation and of the train step
+#      alone, THROUGHPUT_SECONDS [10] each, 0 = skip), then oriCORN from INIT_ORICORN [assets/oricorn]
+#      ("" = random) for ORICORN_MINUTES [10.5], alone on the GPU; beside both on the CPUs the estimator's
+#      TEST scenes and TRAIN scenes (WORKERS [12]). The new weights then replace assets/oricorn in this copy
+#      of the project (the GPU host's), and their held-out accuracy, the collision benchmark and the
+#      estimation ceiling are measured.
 #   1. examples/gpu_estimator.sh from its stage 2: DEF from random weights (the shipped ones learnt the
 #      old weights' targets), oracle planning beside it with the new oriCORN, the estimation table; its
 #      options apply (BASELINES="" trains DEF alone). ESTIMATOR=0 stops after stage 0.
@@ -33,6 +35,9 @@ test_scenes=$!
 python -m defcorn_env.datagen.cli scenes --out runs/scenes --shards 1000 --image-size "$size" --workers "${WORKERS:-12}" \
   --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
 train_scenes=$!
+throughput=${THROUGHPUT_SECONDS:-10}
+[ "$throughput" != 0 ] && timeout 180 python benchmarks/train_throughput.py --only oricorn --seconds "$throughput" \
+  --model "${MODEL:-default}" --object-chunk 256 --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
 python -m defcorn_agent.cli oricorn --workdir runs/oricorn "${init_options[@]}" --seed 1 --minutes "$minutes" \
   --model "${MODEL:-default}" --batch-size "${ORICORN_BATCH:-256}" --object-chunk 256 --eval-every 1000 \
   --eval-pairs 2048 --no-progress > "$logs/oricorn_train.log" 2>&1
