@@ -190,7 +190,7 @@ class DefCornAgent:
         """DEF, loaded at first use (EstimatorWeightsError, naming ``--oracle``, if the weights are missing)."""
         if self._perception is None:
             self._perception = DefPerception(self.config.estimator_weights, self.params, self.oricorn_config,
-                                             self.config.perception, self.oricorn_meta["sha256"])
+                                             self.config.perception, self.oricorn_meta["encoder_sha256"])
         return self._perception
 
     def reset(self) -> None:

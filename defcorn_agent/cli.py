@@ -60,6 +60,8 @@ def _train_parser(sub) -> None:
                    help="objects the pair generator labels at once (GPU: 256; memory ~ chunk * 17 MB)")
     p.add_argument("--init-weights", type=Path, default=None,
                    help="start from these oriCORN weights (e.g. assets/oricorn) instead of random ones")
+    p.add_argument("--freeze-encoder", action="store_true",
+                   help="train the decoders alone: the states, and estimators trained on them, stay valid")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
 
@@ -150,7 +152,7 @@ def _train_oricorn(args) -> dict:
     _initialize_distributed(args)
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
-                            shapes_per_category=args.shapes_per_category,
+                            shapes_per_category=args.shapes_per_category, train_encoder=not args.freeze_encoder,
                             pair_overrides=(("object_chunk", args.object_chunk), ("query_chunk", 128))
                             if args.object_chunk else ())
     model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
@@ -185,7 +187,7 @@ def _eval_estimation(args) -> dict:
     oricorn_params, oricorn_config, oricorn_meta = load_weights(args.oricorn_weights)
     if args.oracle:
         return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes)
-    params, config, _ = load_estimator(args.weights, oricorn_meta["sha256"])
+    params, config, _ = load_estimator(args.weights, oricorn_meta["encoder_sha256"])
     refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
                               args.refine_stride, args.refine_sets)
                  if args.refine_steps else None)

@@ -93,14 +93,14 @@ class DefPerception:
     """DEF's estimate of a scene: ``perception(images, intrinsics, extrinsics) -> Hypotheses``."""
 
     def __init__(self, weights: str | Path | None, oricorn_params, oricorn_config: OricornConfig,
-                 config: PerceptionConfig = PerceptionConfig(), oricorn_sha256: str | None = None):
+                 config: PerceptionConfig = PerceptionConfig(), oricorn_encoder_sha256: str | None = None):
         from defcorn_agent.checkpoint import CheckpointError
         from defcorn_agent.estimator.evaluate import make_refiner
         from defcorn_agent.estimator.train import load_estimator
 
         folder = Path(weights) if weights is not None else SHIPPED_ESTIMATOR
         try:
-            self.params, self.estimator_config, _ = load_estimator(folder, oricorn_sha256)
+            self.params, self.estimator_config, _ = load_estimator(folder, oricorn_encoder_sha256)
         except CheckpointError as exc:
             raise EstimatorWeightsError(
                 f"no usable estimator weights at {folder} ({exc}). Give a weights folder (AgentConfig."

@@ -13,9 +13,7 @@ set -u
 res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
-eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.exit(eval_main())')
-log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+source examples/gpu_lib.sh
 nvidia-smi -L > "$logs/device.txt" 2>&1
 minutes=${BENCH_MINUTES:-5}
 limit=$(python -c "print(int(60 * $minutes + 300))")  # the budget, compilation and the last episode

@@ -20,11 +20,9 @@ set -u
 res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
+source examples/gpu_lib.sh
 model=${MODEL:-default}
-eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.exit(eval_main())')
 train_cli=(python -m defcorn_agent.cli)
-log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2  # later chunks reuse
 nvidia-smi -L > "$logs/device.txt" 2>&1
 size=${IMAGE_SIZE:-64x112}
@@ -59,11 +57,6 @@ if [ "${FROM_STAGE:-1}" = 1 ]; then
 fi
 python -m defcorn_env.datagen.cli report runs/scenes > "$logs/scenes_report.json" 2>&1
 log "2 DEF and baselines on all scenes (${DEF2_MINUTES:-9} + ${DEF3_MINUTES:-2.5} min); oracle planning beside"
-plan() {  # task, extra options
-  local task=$1; shift
-  timeout "$(python -c "print(int(60 * ${PLAN_MINUTES:-10} + 120))")" "${eval_cli[@]}" "$task" --scenes 200 \
-    --minutes "${PLAN_MINUTES:-10}" --no-progress --out "$logs/${task}_oracle.json" "$@" > "$logs/${task}_oracle.log" 2>&1
-}
 plan motion --orion-scenes 3 &
 plan grasp &
 training=()

@@ -9,6 +9,9 @@
 #      TEST scenes and TRAIN scenes (WORKERS [12]). The new weights then replace assets/oricorn in this copy
 #      of the project (the GPU host's), and their held-out accuracy, the collision benchmark and the
 #      estimation ceiling are measured.
+#      FREEZE_ENCODER=1 trains the decoders alone (defcorn-train oricorn --freeze-encoder): the states, and
+#      the shipped estimator, stay valid, so no TRAIN scenes are made and stage 1 is instead the oracle
+#      planning benchmarks (grasp and motion, 200 scenes, PLAN_MINUTES [10]) and benchmarks/motion_checks.py.
 #   1. examples/gpu_estimator.sh from its stage 2: DEF from random weights (the shipped ones learnt the
 #      old weights' targets), oracle planning beside it with the new oriCORN, the estimation table; its
 #      options apply (BASELINES="" trains DEF alone). ESTIMATOR=0 stops after stage 0.
@@ -19,22 +22,25 @@ set -u
 res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
-log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
-eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.exit(eval_main())')
+source examples/gpu_lib.sh
 minutes=${ORICORN_MINUTES:-10.5}
 size=${IMAGE_SIZE:-64x112}
 init=${INIT_ORICORN-assets/oricorn}
 init_options=()
 [ -n "$init" ] && init_options=(--init-weights "$init")
+freeze=${FREEZE_ENCODER:-0}
+[ "$freeze" = 1 ] && init_options+=(--freeze-encoder)
 
 log "0 oriCORN from ${init:-random weights} ($minutes min); scenes beside"
 python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards "${TEST_SHARDS:-4}" --seed 7 \
   --image-size "$size" --workers 2 --no-progress > "$logs/scenes_test.log" 2>&1 &
 test_scenes=$!
-python -m defcorn_env.datagen.cli scenes --out runs/scenes --shards 1000 --image-size "$size" --workers "${WORKERS:-12}" \
-  --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
-train_scenes=$!
+train_scenes=
+if [ "$freeze" != 1 ]; then
+  python -m defcorn_env.datagen.cli scenes --out runs/scenes --shards 1000 --image-size "$size" --workers "${WORKERS:-12}" \
+    --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
+  train_scenes=$!
+fi
 throughput=${THROUGHPUT_SECONDS:-10}
 [ "$throughput" != 0 ] && timeout 180 python benchmarks/train_throughput.py --only oricorn --seconds "$throughput" \
   --model "${MODEL:-default}" --object-chunk 256 --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
@@ -54,9 +60,16 @@ timeout 240 python benchmarks/collision.py --weights assets/oricorn --pairs 2048
 wait "$test_scenes"
 "${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 1 \
   --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
-wait "$oricorn_eval" "$train_scenes"
-if [ "${ESTIMATOR:-1}" = 0 ]; then
-  wait  # the collision benchmark
+wait "$oricorn_eval" $train_scenes
+if [ "$freeze" = 1 ]; then
+  log "1 oracle planning with the new decoders (${PLAN_MINUTES:-10} min), motion checks first"
+  timeout 150 python benchmarks/motion_checks.py --seeds 0 6 --strides 1 8 --out "$logs/motion_checks.json" \
+    > "$logs/motion_checks.log" 2>&1
+  plan grasp &
+  plan motion --orion-scenes 3 &
+fi
+if [ "${ESTIMATOR:-1}" = 0 ] || [ "$freeze" = 1 ]; then
+  wait  # the collision benchmark, the planning
   tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
   log "done"; touch "$res/done"; exit 0
 fi

@@ -25,7 +25,7 @@ def estimator_weights(tmp_path_factory):
     shapes = jax.eval_shape(lambda: estimator_model.init_params(jax.random.PRNGKey(0), config))
     params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
     return save(tmp_path_factory.mktemp("estimator") / "weights", params,
-                {"estimator": json_ready(dataclasses.asdict(config)), "oricorn_sha256": oricorn_meta["sha256"]}, step=0)
+                {"estimator": json_ready(dataclasses.asdict(config)), "oricorn_encoder_sha256": oricorn_meta["encoder_sha256"]}, step=0)
 
 
 def json_ready(d: dict) -> dict:
@@ -81,7 +81,7 @@ def test_missing_estimator_weights_name_the_oracle_option(agent, tmp_path):
 
 def test_estimator_of_other_oricorn_weights_is_refused(agent):
     with pytest.raises(EstimatorWeightsError, match="other oriCORN weights"):
-        DefPerception(None, agent.params, agent.oricorn_config, oricorn_sha256="0" * 64)
+        DefPerception(None, agent.params, agent.oricorn_config, oricorn_encoder_sha256="0" * 64)
 
 
 def test_hold_action_stays_put(agent_env):

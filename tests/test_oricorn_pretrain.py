@@ -72,6 +72,24 @@ def test_training_can_start_from_exported_weights(trained, tmp_path):
         restore_or_create(tmp_path / "other", default_config(), seed=0, init_weights=weights)
 
 
+def test_a_frozen_encoder_keeps_the_states_and_trains_the_decoders(trained, tmp_path):
+    workdir, _ = trained
+    weights = export_weights(workdir / "checkpoint", tmp_path / "weights")
+    params, _, meta = load_weights(weights)
+    frozen = dataclasses.replace(TINY, train_encoder=False)
+    pretrain(tmp_path / "tuned", minutes=5, max_steps=2, config=frozen, model_config=MODEL, progress=False,
+             init_weights=weights)
+    tuned_params, _, tuned = load_weights(export_weights(tmp_path / "tuned" / "checkpoint", tmp_path / "tuned_weights"))
+    assert tuned["encoder_sha256"] == meta["encoder_sha256"] and tuned["sha256"] != meta["sha256"]
+    for name in params:
+        moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params[name]), jax.tree.leaves(tuned_params[name]))]
+        assert (not any(moved)) if name == "encoder" else any(moved), name
+    with pytest.raises(CheckpointError, match="train_encoder=False"):
+        pretrain(tmp_path / "tuned", minutes=5, max_steps=3, config=TINY, model_config=MODEL, progress=False)
+    with pytest.raises(ValueError, match="random encoder"):
+        restore_or_create(tmp_path / "none" / "checkpoint", MODEL, seed=0, train_encoder=False)
+
+
 def test_missing_weights_are_a_clear_error(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_weights(tmp_path / "nothing")

@@ -88,20 +88,22 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
     workdir.mkdir(parents=True, exist_ok=True)
     ckpt = workdir / "checkpoint"
     meta_config = json.loads(json.dumps({"estimator": dataclasses.asdict(config), "train": dataclasses.asdict(train),
-                                         "oricorn_sha256": oricorn_meta["sha256"]}))  # as stored: tuples -> lists
+                                         "oricorn_sha256": oricorn_meta["sha256"],  # as stored: tuples -> lists
+                                         "oricorn_encoder_sha256": oricorn_meta["encoder_sha256"]}))
     make_params = lambda: model.init_params(jax.random.PRNGKey(train.seed), config)  # noqa: E731
     step = 0
     if (ckpt / "meta.json").exists() or init_weights is None:
         params = make_params()
     else:
         params, init_meta = restore_params(init_weights, make_params)
-        _check_targets(init_weights, init_meta, oricorn_meta["sha256"])
+        _check_targets(init_weights, init_meta, oricorn_meta["encoder_sha256"])
         meta_config["init"] = init_record(init_weights, init_meta)
     state = create_train_state(params, train.learning_rate)
     if (ckpt / "meta.json").exists():
         stored = load_meta(ckpt)["config"]
-        if stored.get("estimator") != meta_config["estimator"] or stored.get("oricorn_sha256") != oricorn_meta["sha256"]:
-            raise CheckpointError(f"checkpoint {ckpt} was trained with another estimator config or oriCORN weights")
+        if (stored.get("estimator") != meta_config["estimator"]
+                or stored.get("oricorn_encoder_sha256") != oricorn_meta["encoder_sha256"]):
+            raise CheckpointError(f"checkpoint {ckpt} was trained with another estimator config or oriCORN encoder")
         if "init" in stored:  # where the first chunk started from stays on record
             meta_config["init"] = stored["init"]
         state, meta = restore(ckpt, state)
@@ -150,21 +152,23 @@ def export_estimator(checkpoint: str | Path, out: str | Path) -> Path:
     return export_params(checkpoint, out, create_train_state(model.init_params(jax.random.PRNGKey(0), config)))
 
 
-def load_estimator(folder: str | Path, oricorn_sha256: str | None = None) -> tuple[dict, EstimatorConfig, dict]:
+def load_estimator(folder: str | Path, oricorn_encoder_sha256: str | None = None) -> tuple[dict, EstimatorConfig, dict]:
     """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted, or
-    when ``oricorn_sha256`` is given and the estimator learnt the targets of other oriCORN weights."""
+    when ``oricorn_encoder_sha256`` (``load_weights``' meta has it) is given and the estimator learnt the
+    targets of another oriCORN encoder."""
     config = _config_from_meta(Path(folder))
     params, meta = restore_params(folder, lambda: model.init_params(jax.random.PRNGKey(0), config))
-    if oricorn_sha256 is not None:
-        _check_targets(folder, meta, oricorn_sha256)
+    if oricorn_encoder_sha256 is not None:
+        _check_targets(folder, meta, oricorn_encoder_sha256)
     return params, config, meta
 
 
-def _check_targets(folder: str | Path, meta: dict, oricorn_sha256: str) -> None:
-    """CheckpointError unless the estimator weights of ``meta`` learnt the targets of the oriCORN weights
-    with this sha256."""
-    trained_on = meta["config"].get("oricorn_sha256")
-    if trained_on != oricorn_sha256:
-        raise CheckpointError(f"{folder} was trained on the targets of other oriCORN weights (sha256 {trained_on}, "
-                              f"not {oricorn_sha256}): use the oriCORN weights it was trained with, or retrain it")
+def _check_targets(folder: str | Path, meta: dict, oricorn_encoder_sha256: str) -> None:
+    """CheckpointError unless the estimator weights of ``meta`` learnt the targets of the oriCORN encoder
+    with this sha256 (weights that differ in their decoders alone make the same targets)."""
+    trained_on = meta["config"].get("oricorn_encoder_sha256")
+    if trained_on != oricorn_encoder_sha256:
+        raise CheckpointError(f"{folder} was trained on the targets of other oriCORN weights (encoder sha256 "
+                              f"{trained_on}, not {oricorn_encoder_sha256}): use oriCORN weights with the encoder "
+                              "it was trained with, or retrain it")
 

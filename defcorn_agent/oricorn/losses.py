@@ -75,11 +75,20 @@ def oricorn_loss(params, batch: dict, config: OricornConfig) -> tuple[jax.Array,
     return loss, metrics
 
 
-def create_train_state(rng: jax.Array, config: OricornConfig | None = None) -> TrainState:
-    """Fresh parameters with Adam (``config.learning_rate``) after global-norm clipping."""
+def create_train_state(rng: jax.Array, config: OricornConfig | None = None, train_encoder: bool = True) -> TrainState:
+    """Fresh parameters with Adam (``config.learning_rate``) after global-norm clipping.
+
+    ``train_encoder=False`` freezes f_enc (its updates are zero, it keeps no Adam moments): the decoders
+    learn while every state z, and so every estimator trained on f_enc's targets, stays as it was.
+    """
     config = config or default_config()
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.learning_rate))
-    state = TrainState.create(apply_fn=None, params=init_params(rng, config), tx=tx, config=config)
+    params = init_params(rng, config)
+    if not train_encoder:
+        labels = {name: jax.tree.map(lambda _, frozen=name == "encoder": "frozen" if frozen else "trained", tree)
+                  for name, tree in params.items()}
+        tx = optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, labels)
+    state = TrainState.create(apply_fn=None, params=params, tx=tx, config=config)
     return state.replace(step=jnp.zeros((), jnp.int32))  # a strong int32, as a restored checkpoint has: one compile
 
 

@@ -44,6 +44,8 @@ class PretrainConfig:
     shapes_per_category: cap on library shapes per category in the pools (None: the whole split).
     pair_overrides: ``PairConfig`` fields to change (e.g. {"num_occ_queries": 128}).
     checkpoint_minutes: wall time between checkpoints (one is always written at the end).
+    train_encoder: False fine-tunes the decoders alone, f_enc frozen (``create_train_state``): an
+        estimator trained on the starting weights' targets then stays valid for the new weights.
     """
 
     batch_size: int = 128
@@ -55,6 +57,7 @@ class PretrainConfig:
     shapes_per_category: int | None = None
     checkpoint_minutes: float = 5.0
     pair_overrides: tuple[tuple[str, object], ...] = ()
+    train_encoder: bool = True
 
 
 def _pair_config(config: PretrainConfig, batch_size: int):
@@ -120,19 +123,24 @@ def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[s
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def restore_or_create(folder: Path, model_config: OricornConfig, seed: int,
-                      init_weights: str | Path | None = None) -> tuple[TrainState, int, dict | None]:
+def restore_or_create(folder: Path, model_config: OricornConfig, seed: int, init_weights: str | Path | None = None,
+                      train_encoder: bool = True) -> tuple[TrainState, int, dict | None]:
     """The checkpointed train state in ``folder``, its step and the record of where its first run started
     (None: random parameters). Without a checkpoint: step 0, with the parameters of the weights folder
     ``init_weights`` (a fresh optimiser) or random ones."""
-    state = create_train_state(jax.random.PRNGKey(seed), model_config)
+    state = create_train_state(jax.random.PRNGKey(seed), model_config, train_encoder)
     if (folder / "meta.json").exists():
         stored = load_meta(folder)["config"]
         if stored.get("model") != dataclasses.asdict(model_config):
             raise CheckpointError(f"checkpoint {folder} was trained with another model config: {stored.get('model')}")
+        if stored["pretrain"].get("train_encoder", True) != train_encoder:
+            raise CheckpointError(f"checkpoint {folder} was trained with train_encoder="
+                                  f"{stored['pretrain'].get('train_encoder', True)}: resume it with the same setting")
         restored, meta = restore(folder, state)
         return restored, int(meta["step"]), stored.get("init")
     if init_weights is None:
+        if not train_encoder:
+            raise ValueError("train_encoder=False needs init_weights (or a checkpoint): a random encoder would stay random")
         return state, 0, None
     params, config, meta = load_weights(init_weights)
     if config != model_config:
@@ -161,7 +169,7 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     ckpt = workdir / "checkpoint"
     model_config = model_config or default_config()
     dp = dp or DataParallel.create()
-    state, step, init = restore_or_create(ckpt, model_config, config.seed, init_weights)
+    state, step, init = restore_or_create(ckpt, model_config, config.seed, init_weights, config.train_encoder)
     state, step_fn = dp.replicate(state), dp.jit_replicated(train_step)
     meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
     if init is not None:

@@ -2,13 +2,16 @@
 
 A weights folder (``assets/oricorn`` ships one) is a ``defcorn_agent.checkpoint`` folder holding
 only the ``params`` tree, with the model config and the training record in ``meta.json`` and a
-``MODEL_CARD.md`` that says how the weights were made.
+``MODEL_CARD.md`` that says how the weights were made. Weights whose encoders are equal make the same
+states, so an estimator trained on one's targets serves the other: ``encoder_sha256`` tells.
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import jax
+from flax import serialization
 
 from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore_params
 from defcorn_agent.oricorn.config import OricornConfig
@@ -25,16 +28,23 @@ def _config_from_meta(meta: dict, folder: Path) -> OricornConfig:
         raise CheckpointError(f"{folder} does not record an oriCORN model config: {exc}") from exc
 
 
+def encoder_sha256(params: dict) -> str:
+    """Hex digest of f_enc's parameters (the ``"encoder"`` subtree of ``params``) as stored."""
+    return hashlib.sha256(serialization.to_bytes(jax.device_get(params["encoder"]))).hexdigest()
+
+
 def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     """Write the params of a pre-training checkpoint (a TrainState) as a weights folder."""
     from defcorn_agent.oricorn.losses import create_train_state
 
-    config = _config_from_meta(load_meta(checkpoint), Path(checkpoint))
-    return export_params(checkpoint, out, create_train_state(jax.random.PRNGKey(0), config))
+    meta = load_meta(checkpoint)
+    config, train_encoder = _config_from_meta(meta, Path(checkpoint)), meta["config"]["pretrain"].get("train_encoder", True)
+    return export_params(checkpoint, out, create_train_state(jax.random.PRNGKey(0), config, train_encoder))
 
 
 def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:
-    """(params, config, meta) from a weights folder (default: the shipped ``assets/oricorn``).
+    """(params, config, meta) from a weights folder (default: the shipped ``assets/oricorn``); meta gets
+    ``encoder_sha256`` (computed, not read).
 
     Raises CheckpointError when the folder is missing, incomplete, corrupted or of another model.
     """
@@ -42,4 +52,4 @@ def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig,
     meta = load_meta(folder)
     config = _config_from_meta(meta, folder)
     params, meta = restore_params(folder, lambda: init_params(jax.random.PRNGKey(0), config))
-    return params, config, meta
+    return params, config, {**meta, "encoder_sha256": encoder_sha256(params)}

@@ -1,0 +1,10 @@
+# Shared by the GPU pipelines (sourced; needs $logs): stage log, the eval CLI and the oracle planning benchmark.
+# defcorn-eval by module: the GPU host installs the project without its console scripts.
+eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.exit(eval_main())')
+log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+plan() {  # task (grasp | motion), extra options: 200 scenes with oracle states for PLAN_MINUTES [10]
+  local task=$1; shift
+  timeout "$(python -c "print(int(60 * ${PLAN_MINUTES:-10} + 120))")" "${eval_cli[@]}" "$task" --scenes 200 \
+    --minutes "${PLAN_MINUTES:-10}" --no-progress --out "$logs/${task}_oracle.json" "$@" > "$logs/${task}_oracle.log" 2>&1
+}
