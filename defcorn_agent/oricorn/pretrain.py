@@ -25,7 +25,7 @@ import numpy as np
 from defcorn_agent.checkpoint import CheckpointError, init_record, load_meta, restore, save
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
-from defcorn_agent.oricorn.weights import load_weights
+from defcorn_agent.oricorn.weights import load_weights, trains_encoder
 from defcorn_agent.parallel import DataParallel, to_host
 from defcorn_agent.throughput import StepClock
 
@@ -133,14 +133,15 @@ def restore_or_create(folder: Path, model_config: OricornConfig, seed: int, init
         stored = load_meta(folder)["config"]
         if stored.get("model") != dataclasses.asdict(model_config):
             raise CheckpointError(f"checkpoint {folder} was trained with another model config: {stored.get('model')}")
-        if stored["pretrain"].get("train_encoder", True) != train_encoder:
-            raise CheckpointError(f"checkpoint {folder} was trained with train_encoder="
-                                  f"{stored['pretrain'].get('train_encoder', True)}: resume it with the same setting")
+        if trains_encoder(stored) != train_encoder:
+            raise CheckpointError(f"checkpoint {folder} was trained with train_encoder={trains_encoder(stored)}: "
+                                  "resume it with the same setting")
         restored, meta = restore(folder, state)
         return restored, int(meta["step"]), stored.get("init")
     if init_weights is None:
         if not train_encoder:
-            raise ValueError("train_encoder=False needs init_weights (or a checkpoint): a random encoder would stay random")
+            raise ValueError("train_encoder=False needs init_weights (or a checkpoint): "
+                             "a random encoder would stay random")
         return state, 0, None
     params, config, meta = load_weights(init_weights)
     if config != model_config:

@@ -28,6 +28,11 @@ def _config_from_meta(meta: dict, folder: Path) -> OricornConfig:
         raise CheckpointError(f"{folder} does not record an oriCORN model config: {exc}") from exc
 
 
+def trains_encoder(checkpoint_config: dict) -> bool:
+    """Whether the pre-training run of a checkpoint's ``meta.json`` config trains f_enc (older runs all did)."""
+    return checkpoint_config["pretrain"].get("train_encoder", True)
+
+
 def encoder_sha256(params: dict) -> str:
     """Hex digest of f_enc's parameters (the ``"encoder"`` subtree of ``params``) as stored."""
     return hashlib.sha256(serialization.to_bytes(jax.device_get(params["encoder"]))).hexdigest()
@@ -38,8 +43,9 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     from defcorn_agent.oricorn.losses import create_train_state
 
     meta = load_meta(checkpoint)
-    config, train_encoder = _config_from_meta(meta, Path(checkpoint)), meta["config"]["pretrain"].get("train_encoder", True)
-    return export_params(checkpoint, out, create_train_state(jax.random.PRNGKey(0), config, train_encoder))
+    config = _config_from_meta(meta, Path(checkpoint))
+    template = create_train_state(jax.random.PRNGKey(0), config, trains_encoder(meta["config"]))
+    return export_params(checkpoint, out, template)
 
 
 def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:
