@@ -88,6 +88,15 @@ def panda_spec() -> mujoco.MjSpec:
 
 
 @functools.cache
+def arm_max_speed() -> float:
+    """Fastest joint speed (rad/s) every arm servo can hold: its force limit over its joint's damping."""
+    model = panda_spec().compile()
+    speeds = [model.actuator_forcerange[model.actuator(a).id, 1] / model.dof_damping[model.joint(j).dofadr[0]]
+              for a, j in zip(ARM_ACTUATORS, ARM_JOINTS)]
+    return float(min(speeds))
+
+
+@functools.cache
 def arm_joint_ranges() -> np.ndarray:
     """(7, 2) lower / upper limits (rad) of the arm joints."""
     model = panda_spec().compile()

@@ -4,7 +4,7 @@ eval_cli=(python -c 'import sys; from defcorn_agent.cli import eval_main; sys.ex
 log() { echo "[$(date +%T)] $*" >> "$logs/stages.txt"; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 plan() {  # task (grasp | motion), extra options: 200 scenes with oracle states for PLAN_MINUTES [10]
-  local task=$1; shift
+  local task=$1 name=${1}_${PLAN_TAG:-oracle}; shift  # PLAN_TAG names the result files
   timeout "$(python -c "print(int(60 * ${PLAN_MINUTES:-10} + 120))")" "${eval_cli[@]}" "$task" --scenes 200 \
-    --minutes "${PLAN_MINUTES:-10}" --no-progress --out "$logs/${task}_oracle.json" "$@" > "$logs/${task}_oracle.log" 2>&1
+    --minutes "${PLAN_MINUTES:-10}" --no-progress --out "$logs/$name.json" "$@" > "$logs/$name.log" 2>&1
 }

@@ -10,8 +10,9 @@
 #      of the project (the GPU host's), and their held-out accuracy, the collision benchmark and the
 #      estimation ceiling are measured.
 #      FREEZE_ENCODER=1 trains the decoders alone (defcorn-train oricorn --freeze-encoder): the states, and
-#      the shipped estimator, stay valid, so no TRAIN scenes are made and stage 1 is instead the oracle
-#      planning benchmarks (grasp and motion, 200 scenes, PLAN_MINUTES [10]) and benchmarks/motion_checks.py.
+#      the shipped estimator, stay valid, so no TRAIN scenes are made, the shipped decoders' oracle grasp
+#      benchmark runs beside the training (grasp_oracle_shipped.json: the baseline), and stage 1 is instead the
+#      oracle planning benchmarks (grasp and motion, 200 scenes, PLAN_MINUTES [10]) and motion_checks.py.
 #   1. examples/gpu_estimator.sh from its stage 2: DEF from random weights (the shipped ones learnt the
 #      old weights' targets), oracle planning beside it with the new oriCORN, the estimation table; its
 #      options apply (BASELINES="" trains DEF alone). ESTIMATOR=0 stops after stage 0.
@@ -41,6 +42,11 @@ if [ "$freeze" != 1 ]; then
     --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
   train_scenes=$!
 fi
+shipped_grasp=
+if [ "$freeze" = 1 ]; then  # the baseline: the shipped decoders' grasps, beside the training
+  PLAN_TAG=oracle_shipped plan grasp &
+  shipped_grasp=$!
+fi
 throughput=${THROUGHPUT_SECONDS:-10}
 [ "$throughput" != 0 ] && timeout 180 python benchmarks/train_throughput.py --only oricorn --seconds "$throughput" \
   --model "${MODEL:-default}" --object-chunk 256 --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
@@ -60,7 +66,7 @@ timeout 240 python benchmarks/collision.py --weights assets/oricorn --pairs 2048
 wait "$test_scenes"
 "${eval_cli[@]}" estimation --oracle --data runs/scenes_test --max-scenes 256 --minutes 1 \
   --out "$logs/estimation_oracle.json" > "$logs/eval_oracle.log" 2>&1
-wait "$oricorn_eval" $train_scenes
+wait "$oricorn_eval" $train_scenes $shipped_grasp
 if [ "$freeze" = 1 ]; then
   log "1 oracle planning with the new decoders (${PLAN_MINUTES:-10} min), motion checks first"
   timeout 150 python benchmarks/motion_checks.py --seeds 0 6 --strides 1 8 --out "$logs/motion_checks.json" \

@@ -3,12 +3,13 @@ import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
 
 import gymnasium as gym
 import mink
+import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 from defcorn_env import robot
-from defcorn_env.errors import InvalidActionError
+from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.tasks.commands import TEMPLATES
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # end-effector z pointing down
@@ -123,6 +124,30 @@ def test_bad_actions_are_clear_errors(env, action, message):
     env.reset(seed=0)
     with pytest.raises(InvalidActionError, match=message):
         env.step(action)
+
+
+def test_the_arm_settles_at_each_waypoint_of_a_path(env):
+    # Joint 1 swings 0.8 rad out and back: the servos lag a moving target by ~0.1 s, so the arm must stop at
+    # the far waypoint (a corner) and at the end, not cut the corner or still be moving when the step returns.
+    env.reset(seed=0)
+    out, back = robot.HOME_QPOS + [0.8, 0, 0, 0, 0, 0, 0], robot.HOME_QPOS + [0.1, 0, 0, 0, 0, 0, 0]
+    farthest = []
+
+    def record(m, d):  # the farthest joint 1 gets during the step
+        farthest.append(d.qpos[env._built.arm_qpos][0])
+    mujoco.set_mjcb_control(record)
+    try:
+        env.step({"path": np.stack([out, back]), "gripper": 0})
+    finally:
+        mujoco.set_mjcb_control(None)
+    assert abs(max(farthest) - out[0]) < 2 * env.config.waypoint_tolerance, max(farthest)
+    assert np.abs(env.data.qpos[env._built.arm_qpos] - back).max() < 2 * env.config.waypoint_tolerance
+    assert env._built.model.opt.timestep * len(farthest) < 4.0  # simulated seconds
+
+
+def test_a_joint_speed_the_servos_cannot_follow_is_rejected():
+    with pytest.raises(InvalidSceneError, match="joint_speed"):
+        make(joint_speed=1.2)
 
 
 def test_every_template_can_be_requested(env):

@@ -14,6 +14,7 @@ from defcorn_env.scenes.spec import SceneSpec
 TIMESTEP = 0.002
 OBJECT_DENSITY = 400.0  # kg/m^3 of the convex parts
 OBJECT_FRICTION = (1.2, 0.01, 0.001)
+IMPRATIO = 10.0
 _VISUAL_GROUP, _COLLISION_GROUP = 1, 3
 
 
@@ -90,6 +91,10 @@ def _add_object(spec: mujoco.MjSpec, index: int, asset: ObjectAsset, pos, quat) 
 def _add_world(spec: mujoco.MjSpec, scene: SceneSpec, render_size: tuple[int, int]) -> None:
     spec.option.timestep = TIMESTEP
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # Elliptic friction cones with friction 10x stiffer than the normal force: under MuJoCo's soft contacts
+    # at the defaults (pyramidal, impratio 1) a held object creeps out of the fingers within seconds.
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = IMPRATIO
     spec.visual.global_.offheight = max(render_size[0], 240)  # also fits the 240x320 rgb_array view
     spec.visual.global_.offwidth = max(render_size[1], 320)
     spec.visual.headlight.ambient = (0.35, 0.35, 0.35)

@@ -48,13 +48,18 @@ class PickPlaceConfig:
     template: str | None = None  # force one command template, e.g. "place_left"
     max_waypoints: int = 64
     max_actions: int = 4
-    joint_speed: float = 1.2  # rad/s of the fastest joint along a path
+    joint_speed: float = 0.6  # rad/s of the fastest joint along a path (at most robot.arm_max_speed())
+    waypoint_tolerance: float = 0.005  # rad: the arm settles at each waypoint to within this ...
+    waypoint_seconds: float = 1.0  # ... or for at most this long
     gripper_seconds: float = 0.6  # time given to the fingers after a path
     lift_height: float = 0.10  # fetch / give: lift the target this much while holding it
 
     def __post_init__(self):
         if not MIN_VIEWS <= self.num_views <= MAX_VIEWS:
             raise InvalidSceneError(f"num_views must be in [{MIN_VIEWS}, {MAX_VIEWS}], got {self.num_views}")
+        if not 0 < self.joint_speed <= robot.arm_max_speed():
+            raise InvalidSceneError(f"joint_speed must be in (0, {robot.arm_max_speed():.2f}] rad/s (what the arm's "
+                                    f"servos can follow), got {self.joint_speed}")
 
     @property
     def total_views(self) -> int:
@@ -218,15 +223,24 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
         return path, bool(gripper)
 
     def _follow(self, path: np.ndarray) -> None:
-        model, data, dt = self._built.model, self.data, self._built.model.opt.timestep
+        """Ramp the arm's servo targets along the path (K, 7) at ``joint_speed``, settling at each waypoint.
+
+        The servos lag a moving target (joint damping over stiffness: ~0.1 s), so without the stop
+        at each waypoint the arm would cut the path's corners.
+        """
+        model, data, dt, cfg = self._built.model, self.data, self._built.model.opt.timestep, self.config
         current = data.ctrl[self._built.arm_actuators].copy()
         for waypoint in path:
-            steps = max(1, int(np.ceil(np.abs(waypoint - current).max() / self.config.joint_speed / dt)))
+            steps = max(1, int(np.ceil(np.abs(waypoint - current).max() / cfg.joint_speed / dt)))
             for alpha in np.arange(1, steps + 1) / steps:
                 data.ctrl[self._built.arm_actuators] = current + alpha * (waypoint - current)
                 mujoco.mj_step(model, data)
+            for _ in range(int(cfg.waypoint_seconds / dt)):
+                if np.abs(data.qpos[self._built.arm_qpos] - waypoint).max() < cfg.waypoint_tolerance:
+                    break
+                mujoco.mj_step(model, data)
             current = waypoint
-        for _ in range(int(0.2 / dt)):  # let the arm catch up with the last waypoint
+        for _ in range(int(0.2 / dt)):  # let the arm come to rest at the last waypoint
             mujoco.mj_step(model, data)
 
     def _actuate_gripper(self, close: bool) -> None:
