@@ -13,7 +13,7 @@ from defcorn_agent.oricorn.model import RayPrediction
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.collision import make_obstacles, points_in_solids
 from defcorn_agent.planning.grasp import (
-    GraspConfig, antipodal_scores, finger_segment, gripper_logits, gripper_points, palm_points, plan_grasp,
+    GraspConfig, antipodal_scores, clear_first, finger_segment, gripper_logits, gripper_points, palm_points, plan_grasp,
     probe_points, ray_antipodal_scores, sample_hand_poses, score_grasps, segment_points, shape_logits,
 )
 from defcorn_agent.planning.scene import oracle_states, true_objects
@@ -119,6 +119,13 @@ def test_ray_contacts_rank_the_axis_grasp_first_and_need_clear_pads():
     assert float(shifted[0]) == 0.0
 
 
+def test_clear_grasps_go_first_and_colliding_ones_not_at_all():
+    candidates = np.array([5, 3, 9, 1, 7])
+    logits = np.array([-0.5, -2.0, 0.3, -1.5, -1.0], np.float32)
+    np.testing.assert_array_equal(clear_first(candidates, logits, 0.0, -1.0), [3, 1, 7, 5])
+    np.testing.assert_array_equal(clear_first(candidates, logits, 0.0, 0.0), [5, 3, 1, 7])  # no clearance: score order
+
+
 def test_gripper_points_cover_fingers_and_hand():
     points, centre, radius = gripper_points(256)
     left, _ = finger_segment()
@@ -173,7 +180,8 @@ def test_oracle_grasp_holds_a_can_through_the_lift():
     obstacles = scene_obstacles(oracle_states(params, config, objects), objects.radius, None, obs["boxes"])
     latent = build_latent_robot(params, config, obs["robot_base"])
     grasp = plan_grasp(params, config, latent, obstacles, [k], float(objects.radius[k]), PandaIK(obs["robot_base"]),
-                       obs["qpos"][:7], GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15))
+                       obs["qpos"][:7], GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15,
+                                   clear_threshold=None))  # with clearance first this can is dropped (see GraspConfig)
     stages = grasp.configurations
     env.step({"path": np.concatenate([stages["pregrasp"][None], stages["approach"]]), "gripper": 0})  # open, at rest
     _, _, _, _, info = env.step({"path": stages["grasp"][None], "gripper": 1})

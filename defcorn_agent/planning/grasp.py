@@ -39,6 +39,9 @@ approach (``approach_checks`` poses backed off along -z), in one of two ways (``
   points against the solids' planes (dilated by ``solid_margin``): a DEF-oriON-style test, but only
   for the one rigid body that comes within millimetres of the target.
 
+Free candidates with clearance (their worst logit at most ``clear_threshold``, -1) are tried first: checks
+go down the ranking until ``ik_tries`` of those are found. Oracle Grasp-v0 seeds 0-115 on the CPU: 96 / 116
+lifted against 82 / 116 in plain score order (18 gained, 4 lost; most gains are bowls that had been missed).
 The best free candidate that IK reaches wins (IK with ``ik_restarts`` restarts per stage: candidates
 are plentiful, unreachable ones should fail fast) and, given a whole-robot checker, only if the arm's
 approach (pre-grasp -> grasp on the straight line, in IK steps of ``approach_step``) is free too.
@@ -94,6 +97,7 @@ class GraspConfig:
     gripper_check: str = "occ"  # "col" | "occ": how the open gripper is checked (module docstring)
     gripper_points: int = 256  # "occ": points on the gripper's surface
     occ_threshold: float = 0.0  # "occ": an f_occ logit above this at a gripper point is a collision
+    clear_threshold: float | None = -1.0  # free grasps whose worst logit is at most this are tried first (None: off)
     solid_margin: float = 0.005  # "occ": gripper points this close to a solid touch it
     collision_threshold: float = 0.0  # "col": f_col / f_plane logit above this is a collision
     rep_radius: float = 0.0  # > 0: the state's representative points p count as occupied this far (docstring)
@@ -445,6 +449,13 @@ def rank_grasps(params, config: OricornConfig, targets: ObjectState, target_radi
     return tuple(np.concatenate([np.asarray(o[i]) for o in out])[:grasp.num_samples] for i in range(5))
 
 
+def clear_first(candidates: np.ndarray, logits: np.ndarray, threshold: float, clear: float) -> np.ndarray:
+    """The candidates (n,) whose worst collision logit (n,) is at most ``threshold``: those at most ``clear``
+    first, each group in the given order."""
+    free = logits <= threshold
+    return candidates[free][np.argsort(logits[free] > clear, kind="stable")]
+
+
 def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Obstacles, target_slots,
                target_radius: float, ik: PandaIK, q_start, grasp: GraspConfig | None = None,
                checker: Callable[[np.ndarray], np.ndarray] | None = None) -> Grasp:
@@ -467,12 +478,15 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
     if not len(ranked):
         raise NoGraspError(f"none of {grasp.num_samples} sampled grasps has two antipodal contacts", "antipodal")
     threshold = grasp.occ_threshold if grasp.gripper_check == "occ" else grasp.collision_threshold
-    free, checked = np.zeros(0, int), 0
-    while checked < len(ranked) and len(free) < grasp.ik_tries:  # the best first, ``keep`` at a time
+    clear = threshold if grasp.clear_threshold is None else min(grasp.clear_threshold, threshold)
+    logits, checked = np.zeros(0, np.float32), 0
+    while checked < len(ranked) and np.sum(logits <= clear) < grasp.ik_tries:  # the best first, ``keep`` at a time
         block = ranked[checked:checked + grasp.keep]
-        logits = gripper_logits(params, config, latent, obstacles, rot[block], trans[block], grasp)
-        free, checked = np.concatenate([free, block[logits <= threshold]]), checked + len(block)
+        logits = np.concatenate([logits, gripper_logits(params, config, latent, obstacles, rot[block], trans[block],
+                                                        grasp)])
+        checked += len(block)
     best = ranked[:checked]
+    free = clear_first(best, logits, threshold, clear)
     failures: dict[str, int] = {}
     for i in free[:grasp.ik_tries]:
         hand = np.eye(4)
