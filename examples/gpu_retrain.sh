@@ -5,7 +5,7 @@
 # Stages (minutes from the environment, defaults in brackets):
 #   0. benchmarks/train_throughput.py for oriCORN (pairs/s with online generation and of the train step
 #      alone, THROUGHPUT_SECONDS [10] each, 0 = skip), then oriCORN from INIT_ORICORN [assets/oricorn]
-#      ("" = random) for ORICORN_MINUTES [10.5], alone on the GPU; beside both on the CPUs the estimator's
+#      ("" = random) for ORICORN_MINUTES [10.5], alone on the GPU (but see FREEZE_ENCODER); beside both on the CPUs the estimator's
 #      TEST scenes and TRAIN scenes (WORKERS [12]). The new weights then replace assets/oricorn in this copy
 #      of the project (the GPU host's), and their held-out accuracy, the collision benchmark and the
 #      estimation ceiling are measured.
@@ -42,14 +42,14 @@ if [ "$freeze" != 1 ]; then
     --minutes "$minutes" --no-progress > "$logs/scenes.log" 2>&1 &
   train_scenes=$!
 fi
-shipped_grasp=
-if [ "$freeze" = 1 ]; then  # the baseline: the shipped decoders' grasps, beside the training
-  PLAN_TAG=oracle_shipped plan grasp &
-  shipped_grasp=$!
-fi
 throughput=${THROUGHPUT_SECONDS:-10}
 [ "$throughput" != 0 ] && timeout 180 python benchmarks/train_throughput.py --only oricorn --seconds "$throughput" \
   --model "${MODEL:-default}" --object-chunk 256 --out "$logs/train_throughput.json" > "$logs/train_throughput.log" 2>&1
+shipped_grasp=
+if [ "$freeze" = 1 ]; then  # the baseline: the shipped decoders' grasps, beside the training, not the throughput run
+  PLAN_TAG=oracle_shipped plan grasp &
+  shipped_grasp=$!
+fi
 python -m defcorn_agent.cli oricorn --workdir runs/oricorn "${init_options[@]}" --seed 1 --minutes "$minutes" \
   --model "${MODEL:-default}" --batch-size "${ORICORN_BATCH:-256}" --object-chunk 256 --eval-every 1000 \
   --eval-pairs 2048 --no-progress > "$logs/oricorn_train.log" 2>&1
