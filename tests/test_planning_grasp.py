@@ -181,7 +181,7 @@ def test_oracle_grasp_holds_a_can_through_the_lift():
     latent = build_latent_robot(params, config, obs["robot_base"])
     grasp = plan_grasp(params, config, latent, obstacles, [k], float(objects.radius[k]), PandaIK(obs["robot_base"]),
                        obs["qpos"][:7], GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15,
-                                   clear_threshold=None))  # with clearance first this can is dropped (see GraspConfig)
+                                   clear_threshold=None))  # clear grasps first drop this can in the lift (README)
     stages = grasp.configurations
     env.step({"path": np.concatenate([stages["pregrasp"][None], stages["approach"]]), "gripper": 0})  # open, at rest
     _, _, _, _, info = env.step({"path": stages["grasp"][None], "gripper": 1})
