@@ -61,7 +61,9 @@ plan motion --orion-scenes 3 &
 plan grasp &
 training=()
 for variant in def $baselines; do
-  { def_train "$variant" "${DEF2_MINUTES:-9}" "${LEARNING_RATE:-4e-4}"
+  start=()  # where DEF starts when stage 1 did not run: INIT_WEIGHTS (a checkpoint in runs/def wins)
+  [ "$variant" = def ] && start=("${init_options[@]}")
+  { def_train "$variant" "${DEF2_MINUTES:-9}" "${LEARNING_RATE:-4e-4}" "${start[@]}"
     def_train "$variant" "${DEF3_MINUTES:-2.5}" "${FINAL_LEARNING_RATE:-1e-4}"
     "${train_cli[@]}" estimator --workdir "runs/$variant" --export "runs/$variant/weights" --data runs/scenes \
       >> "$logs/train_$variant.log" 2>&1
