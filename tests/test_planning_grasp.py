@@ -119,11 +119,14 @@ def test_ray_contacts_rank_the_axis_grasp_first_and_need_clear_pads():
     assert float(shifted[0]) == 0.0
 
 
-def test_clear_grasps_go_first_and_colliding_ones_not_at_all():
+def test_clear_grasps_go_first_and_colliding_ones_only_as_a_fallback():
     candidates = np.array([5, 3, 9, 1, 7])
     logits = np.array([-0.5, -2.0, 0.3, -1.5, -1.0], np.float32)
     np.testing.assert_array_equal(clear_first(candidates, logits, 0.0, -1.0), [3, 1, 7, 5])
     np.testing.assert_array_equal(clear_first(candidates, logits, 0.0, 0.0), [5, 3, 1, 7])  # no clearance: score order
+    np.testing.assert_array_equal(clear_first(candidates, logits, 0.0, 0.0, fallback=0.5), [5, 3, 1, 7])  # some free
+    np.testing.assert_array_equal(clear_first(candidates, logits, -3.0, -3.0, fallback=-0.8), [3, 1, 7])  # none free
+    assert len(clear_first(candidates, logits, -3.0, -3.0)) == 0
 
 
 def test_gripper_points_cover_fingers_and_hand():

@@ -42,6 +42,10 @@ approach (``approach_checks`` poses backed off along -z), in one of two ways (``
 Free candidates with clearance (their worst logit at most ``clear_threshold``, -1) are tried first: checks
 go down the ranking until ``ik_tries`` of those are found. Oracle Grasp-v0 seeds 0-115 on the CPU: 96 / 116
 lifted against 82 / 116 in plain score order (18 gained, 4 lost; most gains are bowls that had been missed).
+Where no checked candidate is free, those whose worst logit is at most ``fallback_threshold`` (0.5) are
+tried, least colliding first: f_occ's blur about flat faces puts the few truly free grasps of the cameras
+(wider than the opening but for their depth) at logits 0.01-0.8 (oracle seeds 1 and 12: 3 and 31 of the
+ranked candidates keep the open gripper within 3 mm of the true meshes; f_occ calls none free).
 The best free candidate that IK reaches wins (IK with ``ik_restarts`` restarts per stage: candidates
 are plentiful, unreachable ones should fail fast) and, given a whole-robot checker, only if the arm's
 approach (pre-grasp -> grasp on the straight line, in IK steps of ``approach_step``) is free too.
@@ -98,6 +102,7 @@ class GraspConfig:
     gripper_points: int = 256  # "occ": points on the gripper's surface
     occ_threshold: float = 0.0  # "occ": an f_occ logit above this at a gripper point is a collision
     clear_threshold: float | None = -1.0  # free grasps whose worst logit is at most this are tried first (None: off)
+    fallback_threshold: float | None = 0.5  # none free: those at most this are tried, least logit first (None: off)
     solid_margin: float = 0.005  # "occ": gripper points this close to a solid touch it
     collision_threshold: float = 0.0  # "col": f_col / f_plane logit above this is a collision
     rep_radius: float = 0.0  # > 0: the state's representative points p count as occupied this far (docstring)
@@ -131,6 +136,7 @@ class Grasp:
     configurations: dict
     candidates: int  # sampled
     collision_free: int  # of the ``keep`` best, how many passed the collision checks
+    logit: float = -np.inf  # its worst collision logit (above the threshold: a fallback grasp)
 
 
 @functools.cache
@@ -449,10 +455,13 @@ def rank_grasps(params, config: OricornConfig, targets: ObjectState, target_radi
     return tuple(np.concatenate([np.asarray(o[i]) for o in out])[:grasp.num_samples] for i in range(5))
 
 
-def clear_first(candidates: np.ndarray, logits: np.ndarray, threshold: float, clear: float) -> np.ndarray:
+def clear_first(candidates: np.ndarray, logits: np.ndarray, threshold: float, clear: float,
+                fallback: float | None = None) -> np.ndarray:
     """The candidates (n,) whose worst collision logit (n,) is at most ``threshold``: those at most ``clear``
-    first, each group in the given order."""
+    first, each group in the given order. Where none is, those at most ``fallback``, least logit first."""
     free = logits <= threshold
+    if not free.any() and fallback is not None:
+        return candidates[np.argsort(logits, kind="stable")][:np.sum(logits <= fallback)]
     return candidates[free][np.argsort(logits[free] > clear, kind="stable")]
 
 
@@ -486,7 +495,8 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
                                                         grasp)])
         checked += len(block)
     best = ranked[:checked]
-    free = clear_first(best, logits, threshold, clear)
+    free = clear_first(best, logits, threshold, clear, grasp.fallback_threshold)
+    logit_of = dict(zip(best.tolist(), logits.tolist()))
     failures: dict[str, int] = {}
     for i in free[:grasp.ik_tries]:
         hand = np.eye(4)
@@ -503,7 +513,8 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
             failures["approach"] = failures.get("approach", 0) + 1
             continue
         return Grasp(pose=hand, score=float(scores[i]), contacts=contacts[i], normals=normals[i],
-                     configurations=stages, candidates=grasp.num_samples, collision_free=len(free))
+                     configurations=stages, candidates=grasp.num_samples, collision_free=len(free),
+                     logit=logit_of[int(i)])
     raise NoGraspError(f"{len(free)} of the {len(best)} best grasps are collision-free; none of the first "
                        f"{min(len(free), grasp.ik_tries)} is reachable with a free approach (failures: {failures})",
                        "reach" if len(free) else "collision")
