@@ -136,7 +136,7 @@ class Grasp:
     configurations: dict
     candidates: int  # sampled
     collision_free: int  # of the ``keep`` best, how many passed the collision checks
-    logit: float = -np.inf  # its worst collision logit (above the threshold: a fallback grasp)
+    logit: float  # its worst collision logit (above the threshold: a fallback grasp)
 
 
 @functools.cache
@@ -495,10 +495,10 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
                                                         grasp)])
         checked += len(block)
     best = ranked[:checked]
-    free = clear_first(best, logits, threshold, clear, grasp.fallback_threshold)
-    logit_of = dict(zip(best.tolist(), logits.tolist()))
+    order = clear_first(np.arange(checked), logits, threshold, clear, grasp.fallback_threshold)  # into ``best``
     failures: dict[str, int] = {}
-    for i in free[:grasp.ik_tries]:
+    for j in order[:grasp.ik_tries]:
+        i = best[j]
         hand = np.eye(4)
         hand[:3, :3], hand[:3, 3] = rot[i], trans[i]
         try:
@@ -513,8 +513,8 @@ def plan_grasp(params, config: OricornConfig, latent: LatentRobot, obstacles: Ob
             failures["approach"] = failures.get("approach", 0) + 1
             continue
         return Grasp(pose=hand, score=float(scores[i]), contacts=contacts[i], normals=normals[i],
-                     configurations=stages, candidates=grasp.num_samples, collision_free=len(free),
-                     logit=logit_of[int(i)])
-    raise NoGraspError(f"{len(free)} of the {len(best)} best grasps are collision-free; none of the first "
-                       f"{min(len(free), grasp.ik_tries)} is reachable with a free approach (failures: {failures})",
-                       "reach" if len(free) else "collision")
+                     configurations=stages, candidates=grasp.num_samples, collision_free=len(order),
+                     logit=float(logits[j]))
+    raise NoGraspError(f"{len(order)} of the {len(best)} best grasps are collision-free; none of the first "
+                       f"{min(len(order), grasp.ik_tries)} is reachable with a free approach (failures: {failures})",
+                       "reach" if len(order) else "collision")
