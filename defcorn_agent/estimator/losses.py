@@ -15,6 +15,7 @@ The same ``state_distance`` is the Hungarian matching cost and the matched-slot 
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -281,7 +282,14 @@ def make_train_step(denoise_fn: Callable, features_fn: Callable, segment_fn: Cal
     return train_step
 
 
+@functools.lru_cache(maxsize=None)
+def _clipped_adam(learning_rate: float, grad_clip: float) -> optax.GradientTransformation:
+    # One object per setting: the optimiser is static metadata of the TrainState pytree, so a new one
+    # would make a jitted train step retrace and recompile for a resumed state.
+    return optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
+
+
 def create_train_state(params, learning_rate: float = 4e-4, grad_clip: float = 1.0) -> train_state.TrainState:
     """Adam (paper: 4e-4) after global-norm clipping, over the estimator's ``params``."""
-    tx = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
-    return train_state.TrainState.create(apply_fn=None, params=params, tx=tx)
+    state = train_state.TrainState.create(apply_fn=None, params=params, tx=_clipped_adam(learning_rate, grad_clip))
+    return state.replace(step=jnp.zeros((), jnp.int32))  # a strong int32, as a restored checkpoint has

@@ -9,6 +9,7 @@ processes) the scene batch is split over a device mesh and the state replicated 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -39,8 +40,10 @@ class EstimatorTrainConfig:
     checkpoint_minutes: float = 5.0
 
 
+@functools.lru_cache(maxsize=8)
 def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
-    """The jitted ``train_step(state, batch, key) -> (state, metrics)`` for ``config``.
+    """The jitted ``train_step(state, batch, key) -> (state, metrics)`` for ``config`` (one per settings in a
+    process: a resumed run in the same process reuses its compiled step).
 
     def / detr3d: recurrent x0-prediction from noised targets (h = ``train.recurrent_h`` rounds).
     nondm: the same set loss on one pass from the learned queries (no noise, one round), i.e. regression.

@@ -82,14 +82,24 @@ def create_train_state(rng: jax.Array, config: OricornConfig | None = None, trai
     learn while every state z, and so every estimator trained on f_enc's targets, stays as it was.
     """
     config = config or default_config()
-    tx = optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.learning_rate))
-    params = init_params(rng, config)
-    if not train_encoder:
-        labels = {name: jax.tree.map(lambda _, frozen=name == "encoder": "frozen" if frozen else "trained", tree)
-                  for name, tree in params.items()}
-        tx = optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, labels)
-    state = TrainState.create(apply_fn=None, params=params, tx=tx, config=config)
+    tx = _optimizer(config.learning_rate, config.grad_clip, train_encoder)
+    state = TrainState.create(apply_fn=None, params=init_params(rng, config), tx=tx, config=config)
     return state.replace(step=jnp.zeros((), jnp.int32))  # a strong int32, as a restored checkpoint has: one compile
+
+
+@functools.lru_cache(maxsize=None)
+def _optimizer(learning_rate: float, grad_clip: float, train_encoder: bool) -> optax.GradientTransformation:
+    # One object per setting: the optimiser is static metadata of the TrainState pytree, so a new one
+    # would make a jitted train step retrace and recompile for a resumed state.
+    tx = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
+    if train_encoder:
+        return tx
+    return optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, _encoder_frozen)
+
+
+def _encoder_frozen(params: dict) -> dict:
+    return {name: jax.tree.map(lambda _, frozen=name == "encoder": "frozen" if frozen else "trained", tree)
+            for name, tree in params.items()}
 
 
 @jax.jit
