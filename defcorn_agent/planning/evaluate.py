@@ -86,8 +86,8 @@ def estimator_fn(weights: str | Path, hypotheses: int = 2, samples: int = 32, se
     return states_fn
 
 
-def _obstacles(scene: SceneStates, boxes: np.ndarray):
-    return scene_obstacles(scene.states, scene.radius, scene.mask, boxes)
+def _obstacles(scene: SceneStates, boxes: np.ndarray, solid_margin: float = 0.0):
+    return scene_obstacles(scene.states, scene.radius, scene.mask, boxes, solid_margin)
 
 
 def _summary(rows: list[dict], keys: tuple[str, ...]) -> dict:
@@ -133,11 +133,12 @@ MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception
 
 def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
                     motion: MotionConfig = MotionConfig(), threshold: float = -1.0, orion_scenes: int = 5,
-                    image_size: tuple[int, int] = (64, 112), progress: bool = True, minutes: float | None = None
-                    ) -> dict:
+                    image_size: tuple[int, int] = (64, 112), progress: bool = True, minutes: float | None = None,
+                    solid_margin: float = 0.0) -> dict:
     """MotionPlan-v0 over ``scenes`` seeds: oracle, estimated (with ``estimate``) and DEF-oriON rows.
 
     ``minutes``: stop after the scene in which this much wall time runs out (the rows so far count).
+    ``solid_margin``: the shelf's boxes grow by this much (m) for the planner (``scene_obstacles``).
     """
     from tqdm import tqdm
 
@@ -154,17 +155,18 @@ def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int 
         truth = oracle(obs, info)
         sources = [("oracle", truth)] + ([("estimated", estimate(obs, info))] if estimate is not None else [])
         for name, scene in sources:
-            checker = CollisionChecker(params, config, robot_here, _obstacles(scene, obs[OBS_BOXES]), threshold)
+            obstacles = _obstacles(scene, obs[OBS_BOXES], solid_margin)
+            checker = CollisionChecker(params, config, robot_here, obstacles, threshold)
             rows[name].append({"seed": seed + i, **_motion_row(env, checker, scene, motion, obs)})
         if i < orion_scenes:
             start = time.perf_counter()
-            checker = OrionChecker(params, config, robot_here, _obstacles(truth, obs[OBS_BOXES]))
+            checker = OrionChecker(params, config, robot_here, _obstacles(truth, obs[OBS_BOXES], solid_margin))
             row = _motion_row(env, checker, replace(truth, seconds=time.perf_counter() - start), motion, obs)
             row["setup_s"] = row.pop("perception_s")
             rows["orion"].append({"seed": seed + i, **row})
     env.close()
     return {"task": "motion", "seed": seed, **{k: _summary(v, MOTION_KEYS) for k, v in rows.items() if v},
-            "device": _device(), "motion_config": motion.__dict__, "paper": PAPER["motion"],
+            "device": _device(), "motion_config": motion.__dict__, "solid_margin": solid_margin, "paper": PAPER["motion"],
             "targets": TARGETS["motion"]}
 
 
@@ -275,6 +277,7 @@ def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
                         help="camera image size (the estimator's, when one is given)")
     if task == "motion":
         parser.add_argument("--orion-scenes", type=int, default=5, help="scenes also planned with DEF-oriON (slow)")
+        parser.add_argument("--solid-margin", type=float, default=0.0, help="grow the shelf's boxes by this (m)")
     else:
         parser.add_argument("--grasp-samples", type=int, default=GraspConfig.num_samples)
         parser.add_argument("--gripper-check", choices=("col", "occ"), default=GraspConfig.gripper_check,
@@ -296,7 +299,7 @@ def run(args: argparse.Namespace) -> dict:
     common = dict(scenes=args.scenes, seed=args.seed, estimate=estimate, motion=motion, threshold=args.threshold,
                   image_size=size, progress=not args.no_progress, minutes=args.minutes)
     if args.planning_task == "motion":
-        return evaluate_motion(params, config, orion_scenes=args.orion_scenes, **common)
+        return evaluate_motion(params, config, orion_scenes=args.orion_scenes, solid_margin=args.solid_margin, **common)
     grasp = replace(GraspConfig(), num_samples=args.grasp_samples, gripper_check=args.gripper_check,
                     contact_model=args.contact_model, seed=args.seed)
     return evaluate_grasp(params, config, grasp=grasp, **common)

@@ -78,12 +78,16 @@ def state_radius(states: ObjectState, pad: float = 0.05) -> np.ndarray:
     return np.asarray(jnp.max(jnp.linalg.norm(states.p - states.c[..., None, :], axis=-1), axis=-1) + pad)
 
 
-def scene_obstacles(states: ObjectState, radius, mask, boxes) -> Obstacles:
+def scene_obstacles(states: ObjectState, radius, mask, boxes, solid_margin: float = 0.0) -> Obstacles:
     """Obstacles of H hypotheses (states, radius, mask with leading (H, K)) and an observation's ``boxes``
     (rows of centre and half-sizes, zero rows unused), padded to MAX_SLOTS objects and MAX_SOLIDS solids
-    so that every scene shares the compiled checkers."""
+    so that every scene shares the compiled checkers. ``solid_margin`` (m) grows every box by that much
+    on each side: f_plane's answers then keep the links that far from the boards."""
+    if solid_margin < 0:
+        raise PlanningInputError(f"solid_margin must be >= 0, got {solid_margin}")
     centres, halves = split_boxes(boxes)
-    return make_obstacles(states, radius, mask, centres, halves, max_objects=MAX_SLOTS, max_solids=MAX_SOLIDS)
+    return make_obstacles(states, radius, mask, centres, halves + solid_margin, max_objects=MAX_SLOTS,
+                          max_solids=MAX_SOLIDS)
 
 
 def support_height(boxes, point) -> float:
