@@ -127,6 +127,11 @@ def _motion_row(env, checker, scene: SceneStates, motion: MotionConfig, obs: dic
             "escaped": float(any(plan.escaped))}
 
 
+SOLID_MARGIN = 0.003
+"""MotionPlan-v0's boxes grow by 3 mm for the planner: f_plane put links 0.5-2 mm into the boards at
+logits -1 to -2 (4 of the 6 oracle paths that touched the true geometry on seeds 0-67). Oracle seeds 0-67
+on the CPU: 62 / 68 with 3 mm and with 5 mm against 60 / 68 without (narrow passages then fail more often
+to "no path"; benchmarks/results/cpu_2026-12-18)."""
 MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception_s", "search_s", "shortcut_s", "plan_s",
                "total_s", "checked", "waypoints", "setup_s")
 
@@ -134,11 +139,12 @@ MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception
 def evaluate_motion(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
                     motion: MotionConfig = MotionConfig(), threshold: float = -1.0, orion_scenes: int = 5,
                     image_size: tuple[int, int] = (64, 112), progress: bool = True, minutes: float | None = None,
-                    solid_margin: float = 0.0) -> dict:
+                    solid_margin: float = SOLID_MARGIN) -> dict:
     """MotionPlan-v0 over ``scenes`` seeds: oracle, estimated (with ``estimate``) and DEF-oriON rows.
 
     ``minutes``: stop after the scene in which this much wall time runs out (the rows so far count).
-    ``solid_margin``: the shelf's boxes grow by this much (m) for the planner (``scene_obstacles``).
+    ``solid_margin``: the shelf's boxes grow by this much (m) for the planner (``scene_obstacles``; see
+    SOLID_MARGIN).
     """
     from tqdm import tqdm
 
@@ -277,7 +283,8 @@ def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
                         help="camera image size (the estimator's, when one is given)")
     if task == "motion":
         parser.add_argument("--orion-scenes", type=int, default=5, help="scenes also planned with DEF-oriON (slow)")
-        parser.add_argument("--solid-margin", type=float, default=0.0, help="grow the shelf's boxes by this (m)")
+        parser.add_argument("--solid-margin", type=float, default=SOLID_MARGIN,
+                            help="grow the shelf's boxes by this much (m) for the planner")
     else:
         parser.add_argument("--grasp-samples", type=int, default=GraspConfig.num_samples)
         parser.add_argument("--gripper-check", choices=("col", "occ"), default=GraspConfig.gripper_check,
