@@ -15,7 +15,6 @@ The same ``state_distance`` is the Hungarian matching cost and the matched-slot 
 """
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -27,6 +26,7 @@ from flax.training import train_state
 from scipy.optimize import linear_sum_assignment
 
 from defcorn_agent.estimator.config import CONFIDENCE_TARGETS
+from defcorn_agent.optim import clipped_adam
 from defcorn_agent.oricorn.state import ObjectState
 
 #: (α_p, α_c, α_z) of the paper (Appendix: 90, 200, 1).
@@ -282,14 +282,7 @@ def make_train_step(denoise_fn: Callable, features_fn: Callable, segment_fn: Cal
     return train_step
 
 
-@functools.lru_cache(maxsize=None)
-def _clipped_adam(learning_rate: float, grad_clip: float) -> optax.GradientTransformation:
-    # One object per setting: the optimiser is static metadata of the TrainState pytree, so a new one
-    # would make a jitted train step retrace and recompile for a resumed state.
-    return optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
-
-
 def create_train_state(params, learning_rate: float = 4e-4, grad_clip: float = 1.0) -> train_state.TrainState:
     """Adam (paper: 4e-4) after global-norm clipping, over the estimator's ``params``."""
-    state = train_state.TrainState.create(apply_fn=None, params=params, tx=_clipped_adam(learning_rate, grad_clip))
+    state = train_state.TrainState.create(apply_fn=None, params=params, tx=clipped_adam(learning_rate, grad_clip))
     return state.replace(step=jnp.zeros((), jnp.int32))  # a strong int32, as a restored checkpoint has

@@ -16,6 +16,7 @@ import optax
 from flax import struct
 from flax.training import train_state
 
+from defcorn_agent.optim import clipped_adam
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.model import collision, encode_batch, init_params, occupancy, plane, ray
 
@@ -89,9 +90,8 @@ def create_train_state(rng: jax.Array, config: OricornConfig | None = None, trai
 
 @functools.lru_cache(maxsize=None)
 def _optimizer(learning_rate: float, grad_clip: float, train_encoder: bool) -> optax.GradientTransformation:
-    # One object per setting: the optimiser is static metadata of the TrainState pytree, so a new one
-    # would make a jitted train step retrace and recompile for a resumed state.
-    tx = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
+    # One object per setting, as ``clipped_adam`` (the optimiser is static TrainState metadata).
+    tx = clipped_adam(learning_rate, grad_clip)
     if train_encoder:
         return tx
     return optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, _encoder_frozen)
