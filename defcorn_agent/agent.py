@@ -344,12 +344,12 @@ class DefCornAgent:
         actions = [{"path": np.concatenate([plan.reach.action(), stages["approach"]]), "gripper": 0},
                    {"path": stages["grasp"][None], "gripper": 1}]
         if plan.command.relation is None:
-            actions.append({"path": stages["lift"][None], "gripper": 1})
+            actions.append({"path": stages["lift_path"], "gripper": 1})
         else:
             place = plan.place_configurations
             carrying = self._carry_checker(plan, latent, obstacles.without(plan.target_slots))
             plan.carry = plan_motion(carrying, stages["lift"], place["preplace"], cfg.motion)
-            actions.append({"path": np.concatenate([stages["lift"][None], plan.carry.action(), place["descent"]]),
+            actions.append({"path": np.concatenate([stages["lift_path"], plan.carry.action(), place["descent"]]),
                             "gripper": 1})
             actions.append({"path": place["place"][None], "gripper": 0})
         for action in actions:

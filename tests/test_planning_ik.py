@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from defcorn_agent.planning.errors import IKError, PlanningInputError
-from defcorn_agent.planning.ik import PandaIK, grasp_configurations, place_configurations, pose
+from defcorn_agent.planning.ik import LIFT_PULLS, PandaIK, grasp_configurations, place_configurations, pose
 from defcorn_agent.planning.motion import interpolate_path
 from defcorn_env import robot
 
@@ -49,7 +49,8 @@ def test_unreachable_targets_raise(ik):
 def test_pick_and_place_stages(ik):
     grasp = pose(DOWN, [0.5, 0.1, 0.65])
     qs = grasp_configurations(ik, grasp, robot.HOME_QPOS, approach=0.1, lift=0.15)
-    assert list(qs) == ["pregrasp", "approach", "grasp", "lift"]
+    assert list(qs) == ["pregrasp", "approach", "grasp", "lift", "lift_path"]
+    np.testing.assert_array_equal(qs["lift_path"], qs["lift"][None])  # reachable straight up: one waypoint
     np.testing.assert_array_equal(qs["approach"][-1], qs["grasp"])
     _assert_at(ik, qs["grasp"], grasp)
     np.testing.assert_allclose(ik.fk(qs["pregrasp"])[:3, 3], [0.5, 0.1, 0.75], atol=3e-3)  # backed off along -z_gripper
@@ -59,6 +60,19 @@ def test_pick_and_place_stages(ik):
     np.testing.assert_allclose(ik.fk(placed["preplace"])[:3, 3], [0.45, -0.2, 0.7], atol=3e-3)
     with pytest.raises(IKError, match="grasp"):
         grasp_configurations(ik, pose(DOWN, [0.3, 0.0, -0.5]), robot.HOME_QPOS)
+
+
+def test_a_lift_out_of_reach_straight_up_is_pulled_towards_the_base(ik):
+    grasp = pose(DOWN, [0.75, 0.1, 0.55])  # 55 cm straight above this is beyond the arm
+    with pytest.raises(IKError):
+        ik.solve(pose(DOWN, [0.75, 0.1, 1.1]), robot.HOME_QPOS, orientation=False)
+    qs = grasp_configurations(ik, grasp, robot.HOME_QPOS, lift=0.55)
+    raised, lifted = (ik.fk(q)[:3, 3] for q in qs["lift_path"])
+    np.testing.assert_allclose(raised, [0.75, 0.1, 0.65], atol=3e-3)  # first straight up
+    np.testing.assert_allclose(lifted[2], 1.1, atol=3e-3)  # the whole rise, closer to the base
+    inward = np.dot(grasp[:3, 3] - lifted, [0.75, 0.1, 0.0]) / np.linalg.norm([0.75, 0.1])
+    assert inward == pytest.approx(LIFT_PULLS[0], abs=3e-3)
+    np.testing.assert_array_equal(qs["lift_path"][-1], qs["lift"])
 
 
 def test_line_keeps_the_hand_on_the_straight_line(ik):

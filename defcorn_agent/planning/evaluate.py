@@ -209,7 +209,7 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
     pushed = float(np.linalg.norm(_object_positions(env)[target] - before))
     _, _, _, _, info = env.step({"path": path[-1:], "gripper": 1})
     closed_on_target = bool(info["held"])
-    _, reward, _, _, info = env.step({"path": chosen.configurations["lift"][None], "gripper": 1})
+    _, reward, _, _, info = env.step({"path": chosen.configurations["lift_path"], "gripper": 1})
     # Evaluation only (the planner never sees it): the target moved > 1 cm while the open hand reached it.
     missed = "missed (pushed on approach)" if pushed > 0.01 else "missed"
     failure = None if reward else (missed if not closed_on_target else "dropped" if not info["held"] else "low")

@@ -53,6 +53,7 @@ class PandaIK:
         spec = robot.panda_spec()
         spec.body(robot.BASE_BODY).pos = tuple(float(v) for v in base_pos)
         self.model = spec.compile()
+        self.base_pos = np.asarray(base_pos, np.float64)
         self.config = config or IKConfig()
         self.frame = frame
         self.configuration = mink.Configuration(self.model)
@@ -146,26 +147,54 @@ def line_configurations(ik: PandaIK, start_pose, end_pose, q_start, step: float 
     return np.stack(path)
 
 
+LIFT_PULLS = (0.1, 0.2)  # m: how far towards the base a lift out of reach straight up is moved, in turn
+LIFT_RAISE = 0.10  # m: a moved lift first rises this much straight up
+
+
+def lift_configurations(ik: PandaIK, grasp_pose, q_grasp, lift: float, restarts: int | None = None) -> np.ndarray:
+    """Configurations (n, 7) that raise the hand ``lift`` m from ``grasp_pose`` (4, 4), solved from ``q_grasp`` (7,).
+
+    Straight up in the grasp's orientation, else at that position alone (the held object may turn, the fingers
+    keep it), else -- a tilted or far grasp lifted 55 cm is often out of the Panda's reach -- pulled
+    ``LIFT_PULLS`` towards the base, position only, after a first ``LIFT_RAISE`` m straight up (a lift counts
+    the rise). One row for a straight lift, two for a pulled one; the last is the lift. IKError names "lift".
+    """
+    grasp_pose = np.asarray(grasp_pose, np.float64)
+    up = _shift(grasp_pose, (0, 0, lift))
+    for orientation in (True, False):
+        try:
+            return ik.solve(up, q_grasp, "lift", restarts, orientation=orientation)[None]
+        except IKError as exc:
+            error = exc
+    inward = (ik.base_pos - grasp_pose[:3, 3]) * [1.0, 1.0, 0.0]
+    if lift <= LIFT_RAISE or np.linalg.norm(inward) < 1e-6:
+        raise error
+    inward /= np.linalg.norm(inward)
+    q_raise = ik.solve(_shift(grasp_pose, (0, 0, LIFT_RAISE)), q_grasp, "lift", restarts, orientation=False)
+    for pull in LIFT_PULLS:
+        try:
+            return np.stack([q_raise, ik.solve(_shift(up, pull * inward), q_raise, "lift", restarts,
+                                               orientation=False)])
+        except IKError as exc:
+            error = exc
+    raise error
+
+
 def grasp_configurations(ik: PandaIK, grasp_pose, q_start, approach: float = 0.10, lift: float = 0.10,
                          restarts: int | None = None, step: float = 0.02) -> dict:
     """Pre-grasp (backed off ``approach`` m along the gripper's -z), approach, grasp, lift (``lift`` m up in the world).
 
-    Returns {"pregrasp", "grasp", "lift"} -> (7,) and "approach" -> (n, 7), the straight line pre-grasp -> grasp
-    in ``step`` m steps (its last row is "grasp"); raises IKError naming the first unreachable stage.
-    ``restarts``: of each stage's solve (default the IK config's). A lift the hand cannot reach in the grasp's
-    orientation (a tilted grasp lifted 55 cm is often out of the Panda's reach) is solved for its position
-    alone, from the grasp configuration: the held object may turn, the fingers keep it.
+    Returns {"pregrasp", "grasp", "lift"} -> (7,), "approach" -> (n, 7), the straight line pre-grasp -> grasp
+    in ``step`` m steps (its last row is "grasp"), and "lift_path" -> (m, 7), the waypoints of the lift
+    (:func:`lift_configurations`; its last row is "lift"); raises IKError naming the first unreachable stage.
+    ``restarts``: of each stage's solve (default the IK config's).
     """
     grasp_pose = np.asarray(grasp_pose, np.float64)
     pre = _shift(grasp_pose, -approach * grasp_pose[:3, 2])
     q_pre = ik.solve(pre, q_start, "pregrasp", restarts)
     line = line_configurations(ik, pre, grasp_pose, q_pre, step, "grasp", restarts)
-    lifted = _shift(grasp_pose, (0, 0, lift))
-    try:
-        q_lift = ik.solve(lifted, line[-1], "lift", restarts)
-    except IKError:
-        q_lift = ik.solve(lifted, line[-1], "lift", restarts, orientation=False)
-    return {"pregrasp": q_pre, "approach": line, "grasp": line[-1], "lift": q_lift}
+    lifting = lift_configurations(ik, grasp_pose, line[-1], lift, restarts)
+    return {"pregrasp": q_pre, "approach": line, "grasp": line[-1], "lift": lifting[-1], "lift_path": lifting}
 
 
 def place_configurations(ik: PandaIK, place_pose, q_start, approach: float = 0.10, restarts: int | None = None,
