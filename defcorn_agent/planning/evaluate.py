@@ -215,7 +215,8 @@ def _grasp_row(env, params, config, latent, scene: SceneStates, grasp: GraspConf
     failure = None if reward else (missed if not closed_on_target else "dropped" if not info["held"] else "low")
     return {**row, "success": bool(reward), "failure": failure, "held_after_close": float(closed_on_target),
             "pushed_on_approach_m": pushed,
-            "score": chosen.score, "total_s": scene.seconds + row["grasp_s"] + row["motion_s"],
+            "score": chosen.score, "pulled_lift": float(len(chosen.configurations["lift_path"]) > 1),
+            "total_s": scene.seconds + row["grasp_s"] + row["motion_s"],
             "plan_s": row["grasp_s"] + row["motion_s"]}
 
 
@@ -224,8 +225,8 @@ def _object_positions(env) -> np.ndarray:
     return np.array([env.data.xpos[body] for body in env._built.object_bodies])
 
 
-GRASP_KEYS = ("score", "held_after_close", "pushed_on_approach_m", "perception_s", "grasp_s", "motion_s", "plan_s",
-              "total_s")
+GRASP_KEYS = ("score", "pulled_lift", "held_after_close", "pushed_on_approach_m", "perception_s", "grasp_s", "motion_s",
+              "plan_s", "total_s")
 
 
 def evaluate_grasp(params, config: OricornConfig, scenes: int = 200, seed: int = 0, estimate: StatesFn | None = None,
