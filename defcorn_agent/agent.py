@@ -4,8 +4,10 @@
 
 1. **command**: parsed into target / goal phrases and a relation; phrases must use words the
    grounding model knows (``CommandError`` / ``UnknownPhraseError`` otherwise, raised at once).
-2. **estimation**: DEF's H hypotheses of N oriCORN slots from the views (``perception``), or given
-   ones (``plan(obs, hypotheses=...)``, e.g. the oracle's).
+2. **estimation**: H hypotheses of N oriCORN slots from the views and the furniture boxes
+   (``perception``: by default the visual hull of the segmentation net's masks, seeded and refined;
+   DEF's diffusion with ``PerceptionConfig(method="def")``), or given ones (``plan(obs, hypotheses=...)``,
+   e.g. the oracle's).
 3. **grounding**: dense CLIP features pooled over the pixels f_ray gives each slot of the best
    hypothesis; target (and goal) by cosine with the phrases; in the other hypotheses the slot nearest
    to the chosen one's centroid.
@@ -37,7 +39,7 @@ import numpy as np
 from defcorn_agent.grounding.clip import load_clip
 from defcorn_agent.grounding.commands import CommandError, ParsedCommand, check_vocabulary, parse_command
 from defcorn_agent.grounding.ground import GroundedCommand, GroundingConfig, GroundingError, ground_command
-from defcorn_agent.perception import DefPerception, Hypotheses, PerceptionConfig
+from defcorn_agent.perception import Hypotheses, NothingSeenError, Perception, PerceptionConfig
 from defcorn_agent.planning.collision import MOVING_LINKS, CollisionChecker
 from defcorn_agent.planning.errors import NoPlacementError, PlanningError
 from defcorn_agent.planning.grasp import Grasp, GraspConfig, plan_grasp
@@ -61,13 +63,14 @@ CHECKERS = ("latent", "orion")
 @dataclass(frozen=True)
 class AgentConfig:
     """Everything the agent is made of. ``None`` weights mean the shipped ``assets/oricorn``,
-    ``assets/clip`` and ``assets/estimator``. The defaults fit a 2-core CPU (about a minute per
-    episode); :meth:`paper` gives the paper's sample counts (a GPU)."""
+    ``assets/clip``, ``assets/segmentation`` and ``assets/estimator``. The defaults fit a 2-core CPU (about
+    a minute per episode); :meth:`paper` gives the paper's estimation and sample counts (a GPU)."""
 
     oricorn_weights: Path | None = None
     clip: str | Path | None = None  # anything ``load_clip`` takes
-    estimator_weights: Path | None = None
-    perception: PerceptionConfig = PerceptionConfig(num_samples=4, hypotheses=2, refine_steps=0)
+    estimator_weights: Path | None = None  # DEF (perception methods "def", "hull+def")
+    segmenter_weights: Path | None = None  # the foreground masks of the hull methods
+    perception: PerceptionConfig = PerceptionConfig()
     grounding: GroundingConfig = GroundingConfig()
     grasp: GraspConfig = GraspConfig(num_samples=4096, keep=128, lift=0.15)
     place: PlaceConfig = PlaceConfig()
@@ -90,8 +93,8 @@ class AgentConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "AgentConfig":
-        """The paper's settings: B = 32 sample sets, top H = 2 after 100 refinement steps, 37,500 grasps."""
-        return cls(perception=PerceptionConfig(), grasp=GraspConfig(lift=0.15),
+        """The paper's settings: DEF with B = 32 sample sets, top H = 2 after 100 refinement steps, 37,500 grasps."""
+        return cls(perception=PerceptionConfig.paper(), grasp=GraspConfig(lift=0.15),
                    motion=MotionConfig(), **overrides)
 
     def with_estimator(self, weights: Path | None = None, threshold: float | None = None) -> "AgentConfig":
@@ -179,18 +182,20 @@ class DefCornAgent:
         self.params, self.oricorn_config, self.oricorn_meta = load_weights(self.config.oricorn_weights)
         self.clip = load_clip(self.config.clip)
         self.latent = build_latent_robot(self.params, self.oricorn_config)
-        self._perception: DefPerception | None = None
+        self._perception: Perception | None = None
         self._iks: dict[tuple, PandaIK] = {}
         self.last_plan: Plan | None = None
         self._pending: list[dict] = []
         self._expected: tuple[str, np.ndarray] | None = None
 
     @property
-    def perception(self) -> DefPerception:
-        """DEF, loaded at first use (EstimatorWeightsError, naming ``--oracle``, if the weights are missing)."""
+    def perception(self) -> Perception:
+        """The object estimator, loaded at first use (SegmentationWeightsError / EstimatorWeightsError if its
+        weights are missing)."""
         if self._perception is None:
-            self._perception = DefPerception(self.config.estimator_weights, self.params, self.oricorn_config,
-                                             self.config.perception, self.oricorn_meta["encoder_sha256"])
+            cfg = self.config
+            self._perception = Perception(self.params, self.oricorn_config, cfg.perception, cfg.estimator_weights,
+                                          cfg.segmenter_weights, self.oricorn_meta["encoder_sha256"])
         return self._perception
 
     def reset(self) -> None:
@@ -241,7 +246,8 @@ class DefCornAgent:
             notify(stage)
             start = time.perf_counter()
             if hypotheses is None:
-                hypotheses = self.perception(obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS])
+                hypotheses = self.perception(obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS],
+                                             obs[C.OBS_BOXES])
             plan.hypotheses = hypotheses
             plan.times[stage] = hypotheses.seconds
             for stage in STAGES[1:STAGES.index(until or STAGES[-1]) + 1]:
@@ -251,7 +257,7 @@ class DefCornAgent:
                 start = time.perf_counter()
                 getattr(self, f"_{stage}")(plan, obs)
                 plan.times[stage] = time.perf_counter() - start
-        except (PlanningError, GroundingError) as exc:
+        except (PlanningError, GroundingError, NothingSeenError) as exc:
             plan.times[stage] = time.perf_counter() - start
             plan.failure, plan.error = f"{stage}: {exc}", exc
         return plan

@@ -68,6 +68,8 @@ def _train_parser(sub) -> None:
 
 def _estimator_train_parser(sub) -> None:
     from defcorn_agent.estimator.config import CONFIDENCE_TARGETS
+    from defcorn_agent.estimator.losses import DISTANCE_FORMS
+    from defcorn_agent.estimator.train import EstimatorTrainConfig
 
     p = sub.add_parser("estimator", help="train the DEF estimator on a defcorn-datagen scenes folder")
     _run_arguments(p, batch_size=16)
@@ -78,6 +80,10 @@ def _estimator_train_parser(sub) -> None:
     p.add_argument("--confidence-target", choices=CONFIDENCE_TARGETS, default="quality",
                    help="confidence head target: distance to the nearest object, or the paper's Hungarian match")
     p.add_argument("--learning-rate", type=float, default=4e-4)
+    p.add_argument("--distance-form", choices=DISTANCE_FORMS, default=EstimatorTrainConfig.distance_form,
+                   help="matched-slot loss of the point and centre terms: squared metres, metres, or Huber")
+    p.add_argument("--huber-delta", type=float, default=EstimatorTrainConfig.huber_delta,
+                   help="metres: delta of --distance-form huber")
     p.add_argument("--init-weights", type=Path, default=None,
                    help="start from these estimator weights (e.g. assets/estimator) instead of random ones")
 
@@ -95,7 +101,8 @@ def _train_estimator(args) -> dict:
     nms = {"nms_radius": 0.0} if args.confidence_target == "matched" else {}
     config = make(oricorn_config, variant=args.variant, confidence_target=args.confidence_target, **nms)
     train = EstimatorTrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
-                                 learning_rate=args.learning_rate)
+                                 learning_rate=args.learning_rate, distance_form=args.distance_form,
+                                 huber_delta=args.huber_delta)
     return train_estimator(args.workdir, args.data, args.minutes, args.steps, config, train, args.oricorn_weights,
                            progress=not args.no_progress, init_weights=args.init_weights)
 
@@ -133,6 +140,45 @@ def _train_clip(args) -> dict:
                       eval_data=args.eval_data, progress=not args.no_progress)
 
 
+def _segmentation_train_parser(sub) -> None:
+    p = sub.add_parser("segmentation", help="train the foreground + boundary segmentation U-Net on a scenes folder")
+    _run_arguments(p, batch_size=16)
+    p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen scenes folder (required unless --export)")
+    p.add_argument("--learning-rate", type=float, default=2e-3)
+    p.add_argument("--init-weights", type=Path, default=None,
+                   help="start from these segmentation weights (e.g. assets/segmentation) instead of random ones")
+
+
+def _train_segmentation(args) -> dict:
+    from defcorn_agent.segmentation.model import SegmentationConfig
+    from defcorn_agent.segmentation.train import SegmentationTrainConfig, export_segmenter, train_segmenter
+
+    if args.export:
+        return {"exported": str(export_segmenter(args.workdir, args.export))}
+    if args.data is None:
+        raise SystemExit("defcorn-train segmentation: --data is required (unless --export)")
+    config = SegmentationConfig(widths=(8, 16, 32, 64)) if args.model == "small" else None
+    train = SegmentationTrainConfig(learning_rate=args.learning_rate, log_every=args.log_every)
+    return train_segmenter(args.workdir, args.data, args.minutes, args.steps, args.batch_size, args.init_weights,
+                           args.seed, progress=not args.no_progress, config=config, train=train)
+
+
+def _segmentation_eval_parser(sub) -> None:
+    p = sub.add_parser("segmentation", help="foreground IoU and boundary precision / recall on held-out scenes")
+    p.add_argument("--weights", type=Path, default=None, help="segmentation weights (default: the shipped ones)")
+    p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+
+
+def _eval_segmentation(args) -> dict:
+    from defcorn_agent.segmentation.model import load_segmenter
+    from defcorn_agent.segmentation.train import evaluate_segmenter
+
+    params, config, meta = load_segmenter(args.weights)
+    return {"weights_step": meta.get("step"), **evaluate_segmenter(params, config, args.data, args.max_scenes)}
+
+
 def _eval_parser(sub) -> None:
     p = sub.add_parser("oricorn", help="accuracy of oriCORN's decoders on held-out (test split) pairs")
     p.add_argument("--weights", type=Path, default=None, help="weights folder (default: the shipped ones)")
@@ -161,38 +207,57 @@ def _train_oricorn(args) -> dict:
 
 
 def _estimation_eval_parser(sub) -> None:
-    p = sub.add_parser("estimation", help="AP at 3D IoU 0.25/0.5 and Chamfer of the estimator on held-out scenes")
-    p.add_argument("--weights", type=Path, default=None, help="estimator weights (defcorn-train estimator --export)")
+    p = sub.add_parser("estimation", help="AP at 3D IoU 0.25/0.5, centre errors and Chamfer of perception on "
+                                          "held-out scenes")
+    p.add_argument("--method", choices=("hull", "def", "hull+def"), default="hull",
+                   help="the visual hull of the segmentation masks (default), DEF's diffusion, or DEF from the hull")
     p.add_argument("--oracle", action="store_true",
                    help="score the training targets (f_enc of the true clouds) instead: the ceiling of any estimator")
+    p.add_argument("--true-masks", action="store_true",
+                   help="hull methods: carve the scenes' true foreground masks (the ceiling of the segmentation)")
+    p.add_argument("--weights", type=Path, default=None, help="DEF weights (default: the shipped assets/estimator)")
+    p.add_argument("--segmenter", type=Path, default=None, help="segmentation weights (default: the shipped ones)")
     p.add_argument("--oricorn-weights", type=Path, default=None, help="default: the shipped ones")
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
-    p.add_argument("--samples", type=int, default=32, help="B sample sets per scene")
+    p.add_argument("--samples", type=int, default=None, help="B sample sets per scene (default: def 32, hull 1)")
+    p.add_argument("--voxel", type=float, default=0.01, help="hull methods: voxel edge (m)")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
     p.add_argument("--refine-stride", type=int, default=2, help="render masks on every stride-th pixel")
-    p.add_argument("--refine-sets", type=int, default=None, help="refine only the most confident sets (default: all)")
-    p.add_argument("--threshold", type=float, default=None, help="confidence threshold epsilon (default: the config's)")
+    p.add_argument("--refine-sets", type=int, default=None, help="def: refine only the most confident sets (default: all)")
+    p.add_argument("--threshold", type=float, default=None, help="def: confidence threshold epsilon (default: the config's)")
     p.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this budget runs out")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
 def _eval_estimation(args) -> dict:
-    from defcorn_agent.estimator.evaluate import evaluate_estimator, evaluate_targets, make_refiner
+    from defcorn_agent.estimator.evaluate import evaluate_estimator, evaluate_perception, evaluate_targets, make_refiner
     from defcorn_agent.estimator.train import load_estimator
     from defcorn_agent.oricorn.weights import load_weights
 
-    if args.oracle == (args.weights is not None):
-        raise SystemExit("defcorn-eval estimation: give exactly one of --weights and --oracle")
+    if args.true_masks and args.method == "def":
+        raise SystemExit("defcorn-eval estimation: --true-masks is for the hull methods (--method hull / hull+def)")
     oricorn_params, oricorn_config, oricorn_meta = load_weights(args.oricorn_weights)
     if args.oracle:
         return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes)
-    params, config, _ = load_estimator(args.weights, oricorn_meta["encoder_sha256"])
-    refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
-                              args.refine_stride, args.refine_sets)
-                 if args.refine_steps else None)
-    return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples, args.max_scenes,
-                              refine_fn, minutes=args.minutes, threshold=args.threshold)
+    if args.method == "def":
+        from defcorn_agent.perception import SHIPPED_ESTIMATOR
+
+        params, config, _ = load_estimator(args.weights or SHIPPED_ESTIMATOR, oricorn_meta["encoder_sha256"])
+        refine_fn = (make_refiner(params, config, oricorn_params, oricorn_config, args.refine_steps,
+                                  args.refine_stride, args.refine_sets)
+                     if args.refine_steps else None)
+        return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples or 32,
+                                  args.max_scenes, refine_fn, minutes=args.minutes, threshold=args.threshold)
+    from defcorn_agent.perception import Perception, PerceptionConfig
+
+    samples = args.samples or 1
+    config = PerceptionConfig(method=args.method, num_samples=samples, hypotheses=min(2, samples),
+                              refine_steps=args.refine_steps, refine_stride=args.refine_stride, voxel=args.voxel)
+    perception = Perception(oricorn_params, oricorn_config, config, args.weights,
+                            False if args.true_masks else args.segmenter, oricorn_meta["encoder_sha256"])
+    return evaluate_perception(perception, oricorn_params, oricorn_config, args.data, args.max_scenes,
+                               true_masks=args.true_masks, minutes=args.minutes)
 
 
 def _eval_oricorn(args) -> dict:
@@ -277,7 +342,8 @@ def _run(prog: str, commands: dict, argv: list[str] | None, tables: dict | None 
 def train_main(argv: list[str] | None = None) -> int:
     return _run("defcorn-train", {"oricorn": (_train_parser, _train_oricorn),
                                   "estimator": (_estimator_train_parser, _train_estimator),
-                                  "clip": (_clip_train_parser, _train_clip)}, argv)
+                                  "clip": (_clip_train_parser, _train_clip),
+                                  "segmentation": (_segmentation_train_parser, _train_segmentation)}, argv)
 
 
 def eval_main(argv: list[str] | None = None) -> int:
@@ -288,7 +354,8 @@ def eval_main(argv: list[str] | None = None) -> int:
                                  "grounding": (_grounding_eval_parser, _eval_grounding),
                                  "motion": (_planning_eval_parser("motion"), _eval_planning),
                                  "grasp": (_planning_eval_parser("grasp"), _eval_planning),
-                                 "pickplace": (_pickplace_eval_parser, _eval_pickplace)}, argv, TABLES)
+                                 "pickplace": (_pickplace_eval_parser, _eval_pickplace),
+                                 "segmentation": (_segmentation_eval_parser, _eval_segmentation)}, argv, TABLES)
 
 
 if __name__ == "__main__":

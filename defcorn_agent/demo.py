@@ -1,21 +1,24 @@
 """``defcorn-demo``: one language pick-and-place episode, offline on a CPU, with a report folder.
 
-    defcorn-demo --oracle                                   # ground-truth states: no estimator needed
-    defcorn-demo --oracle --command "Fetch the can." --seed 4 --scene table --views 3
-    defcorn-demo --estimator runs/def/weights --out report/demo   # DEF's estimate from the views
+    defcorn-demo                                            # objects estimated from the 3 camera images
+    defcorn-demo --command "Fetch the can." --seed 4 --scene table --views 3
+    defcorn-demo --oracle                                   # ground-truth object states instead (labelled)
+    defcorn-demo --perception def                           # the paper's diffusion estimator (DEF)
     python -m defcorn_agent.demo --help
 
 It samples a ``defcorn/PickPlace-v0`` scene (``--seed``, ``--scene``, ``--views``), replaces its command
 by ``--command`` if given (its phrases must name objects of the scene), lets ``DefCornAgent`` plan from
-the observation alone -- or, with ``--oracle``, from f_enc of the TRUE objects instead of DEF's
-estimate, labelled so everywhere -- executes the actions under physics and writes to ``--out``:
+the observation alone (``--perception``: the visual hull of the segmentation net's masks by default) --
+or, with ``--oracle``, from f_enc of the TRUE objects instead, labelled so everywhere -- executes the
+actions under physics and writes to ``--out``:
 
     report.md      the command, the verdict, the time of every stage, scores, grasp, placement, paths
     summary.json   the same as data (``Plan.summary()`` plus the episode)
     views.png  estimate.png  grounding.png  grasp.png  path.png  outcome.png
 
 JAX's compilation cache (``--cache-dir``, default ``~/.cache/defcorn/jax``) makes every run after the
-first skip most compilation.
+first skip most compilation. The exit status is 0 when the episode succeeds, 1 when it fails (the report
+says why: the stage that failed, or what the held flags show), 2 for bad options.
 """
 from __future__ import annotations
 
@@ -56,6 +59,7 @@ class DemoConfig:
     template: str | None = None  # with command None: ask the env for this template (e.g. "place_left")
     objects: int | None = None
     oracle: bool = False
+    perception: str = "hull"  # PerceptionConfig.method, without --oracle
     estimator: Path | None = None
     threshold: float | None = None  # the estimator's slot confidence to keep (default: its epsilon)
     size: tuple[int, int] = (64, 112)  # camera images (H, W): the estimator's
@@ -106,6 +110,7 @@ def run_demo(config: DemoConfig) -> dict:
     import gymnasium as gym
     from tqdm import tqdm
 
+    check_config(config)
     enable_compilation_cache(config.cache_dir)
     clock, cpu = time.perf_counter(), time.process_time()
     bar = tqdm(total=len(STEPS), desc="demo", unit="step", disable=not config.progress,
@@ -145,9 +150,10 @@ def run_demo(config: DemoConfig) -> dict:
     bar.n = STEPS.index("execution")
     frames, episode = timed("execution", _execute, env, plan, obs, info)
     summary = {"mode": "ORACLE: ground-truth object states (f_enc of the true surface clouds), not estimated"
-               if config.oracle else f"DEF estimate from the {config.views} views ({agent.perception.folder})",
+               if config.oracle else f"estimated from the {config.views} views: {agent.perception.label}",
                "oracle": config.oracle, "seed": config.seed, "scene": config.scene, "views": config.views,
-               "image_size": list(config.size), "plan": plan.summary(), "episode": episode}
+               "image_size": list(config.size), "plan": plan.summary(), "episode": episode,
+               "why": failure_reason(plan, episode)}
     timed("report", write_report, config, env, obs, plan, frames, summary)
     bar.close()
     summary["wall_s"] = {k: round(v, 3) for k, v in wall.items()}
@@ -169,9 +175,54 @@ def _reset(env, config: DemoConfig):
 
 
 def _agent(config: DemoConfig):
+    from dataclasses import replace
+
     from defcorn_agent.agent import AgentConfig, DefCornAgent
 
-    return DefCornAgent((config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold))
+    agent = (config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold)
+    if config.perception != agent.perception.method:
+        agent = replace(agent, perception=replace(agent.perception, method=config.perception))
+    return DefCornAgent(agent)
+
+
+def check_config(config: DemoConfig) -> None:
+    """DemoError for options no episode can run with, before any model loads."""
+    from defcorn_agent.perception import METHODS
+    from defcorn_env.render import MAX_VIEWS, MIN_VIEWS
+    from defcorn_env.scenes import MAX_OBJECTS, SCENE_KINDS
+
+    if config.scene not in SCENE_KINDS:
+        raise DemoError(f"--scene must be one of {SCENE_KINDS}, got {config.scene!r}")
+    if not MIN_VIEWS <= config.views <= MAX_VIEWS:
+        raise DemoError(f"--views must lie in {MIN_VIEWS}..{MAX_VIEWS}, got {config.views}")
+    if config.objects is not None and not 1 <= config.objects <= MAX_OBJECTS:
+        raise DemoError(f"--objects must lie in 1..{MAX_OBJECTS}, got {config.objects}")
+    if config.perception not in METHODS:
+        raise DemoError(f"--perception must be one of {METHODS}, got {config.perception!r}")
+    if min(config.size) < 8:
+        raise DemoError(f"--size must be at least 8 x 8 pixels, got {config.size}")
+    if config.estimator is not None and not Path(config.estimator).is_dir():
+        raise DemoError(f"--estimator {config.estimator} is not a folder")
+
+
+def failure_reason(plan, episode: dict) -> str | None:
+    """Why the episode failed, in words (None if it succeeded): the planning stage that failed, else what the
+    held flags after each action show (the actions: reach, close, lift / carry, release)."""
+    if episode["success"]:
+        return None
+    if not plan.ok:
+        return f"planning failed at {plan.failure}"
+    held = [step["held"] for step in episode["steps"]]
+    if len(held) < 2:
+        return "the episode ended before the gripper closed"
+    if not held[1]:
+        return "the grasp held nothing: the fingers closed without the object (held = False after the close)"
+    if len(held) > 2 and not held[2]:
+        what = "lift" if len(plan.actions) == 3 else "carry"
+        return f"dropped during the {what} (held = True after the close, False after the {what})"
+    if len(plan.actions) == 3:
+        return "held after the lift, but the object is not lifted 10 cm by both fingers"
+    return "released at the place pose, but the relation does not hold on the true poses (misplaced or fell)"
 
 
 def _execute(env, plan, obs, info):
@@ -197,7 +248,7 @@ def write_report(config: DemoConfig, env, obs, plan, frames, summary) -> None:
     matplotlib.use("Agg")
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
-    label = "ORACLE (ground-truth states)" if config.oracle else "DEF estimate"
+    label = "ORACLE (ground-truth states)" if config.oracle else f"estimated ({config.perception})"
     figures = {"views.png": _views_figure(obs), "outcome.png": _outcome_figure(frames, summary)}
     if plan.hypotheses is not None:
         figures["estimate.png"] = _estimate_figure(obs, plan, label)
@@ -336,12 +387,13 @@ def _outcome_figure(frames, summary):
 def _markdown(config: DemoConfig, plan, summary, pictures) -> str:
     p, episode = summary["plan"], summary["episode"]
     lines = [f"# defcorn demo: {p['command']}", "",
-             f"**Result: {'SUCCEEDED' if episode['success'] else 'FAILED'}**"
-             + ("" if plan.ok else f" (planning failed at {plan.failure})"), "",
-             f"- Perception: **{summary['mode']}**",
-             f"- Scene: {config.scene}, seed {config.seed}, {config.views} views of {config.size[0]}x{config.size[1]}",
-             f"- Parsed: target {p['target_phrase']!r}" + (f", relation {p['relation']!r}, goal {p['goal_phrase']!r}"
-                                                           if p["relation"] else ""), ""]
+             f"**Result: {'SUCCEEDED' if episode['success'] else 'FAILED'}**", ""]
+    if summary["why"]:
+        lines += [f"**Why:** {summary['why']}", ""]
+    lines += [f"- Perception: **{summary['mode']}**",
+              f"- Scene: {config.scene}, seed {config.seed}, {config.views} views of {config.size[0]}x{config.size[1]}",
+              f"- Parsed: target {p['target_phrase']!r}" + (f", relation {p['relation']!r}, goal {p['goal_phrase']!r}"
+                                                            if p["relation"] else ""), ""]
     lines += ["## Time per stage (wall, this machine)", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in p["times_s"].items()] + [f"| plan total | {p['total_s']:.2f} |", ""]
     if "grounding" in p:
@@ -385,12 +437,15 @@ def build_parser() -> argparse.ArgumentParser:
     d = DemoConfig()
     parser.add_argument("--command", default=None, help="the language command (default: the env's)")
     parser.add_argument("--template", default=None, help="without --command: the env's template, e.g. place_left")
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--scene", choices=("table", "shelf"), default=d.scene)
+    parser.add_argument("--seed", type=int, default=d.seed, help="the scene's seed")
+    parser.add_argument("--scene", choices=("table", "shelf"), default=d.scene, help="the furniture")
     parser.add_argument("--views", type=int, default=d.views, help="fixed cameras, 2-5")
     parser.add_argument("--objects", type=int, default=None, help="objects in the scene, 1-7 (default: drawn)")
-    parser.add_argument("--oracle", action="store_true", help="plan on ground-truth object states, not DEF's")
-    parser.add_argument("--estimator", type=Path, default=None, help="estimator weights (default assets/estimator)")
+    parser.add_argument("--oracle", action="store_true", help="plan on ground-truth object states, not estimated ones")
+    parser.add_argument("--perception", choices=("hull", "def", "hull+def"), default=d.perception,
+                        help="how objects are estimated from the views (default: hull)")
+    parser.add_argument("--estimator", type=Path, default=None,
+                        help="DEF weights for --perception def / hull+def (default assets/estimator)")
     parser.add_argument("--threshold", type=float, default=None,
                         help="slot confidence the estimator must exceed (default: its epsilon; the shipped, "
                              "undertrained weights keep nothing at 0.5)")
@@ -398,23 +453,28 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=d.out, help="report folder")
     parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="JAX compilation cache")
     parser.add_argument("--no-cache", action="store_true", help="compile everything afresh")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     config = DemoConfig(out=args.out, seed=args.seed, scene=args.scene, views=args.views, command=args.command,
-                        template=args.template, objects=args.objects, oracle=args.oracle, estimator=args.estimator,
-                        threshold=args.threshold,
+                        template=args.template, objects=args.objects, oracle=args.oracle, perception=args.perception,
+                        estimator=args.estimator, threshold=args.threshold,
                         size=tuple(args.size), cache_dir=None if args.no_cache else args.cache_dir,
                         progress=not args.no_progress)
+    try:
+        check_config(config)
+    except DemoError as exc:
+        parser.error(str(exc))
     summary = run_demo(config)
-    verdict = "SUCCEEDED" if summary["episode"]["success"] else "FAILED"
-    failure = summary["plan"]["failure"]
-    print(f"{summary['plan']['command']} -> {verdict}{f' ({failure})' if failure else ''} in "
+    success = summary["episode"]["success"]
+    why = summary["why"]
+    print(f"{summary['plan']['command']} -> {'SUCCEEDED' if success else 'FAILED'}{f' ({why})' if why else ''} in "
           f"{summary['total_wall_s']:.1f} s; report: {config.out / 'report.md'}")
-    return 0
+    return 0 if success else 1
 
 
 if __name__ == "__main__":

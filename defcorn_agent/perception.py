@@ -1,16 +1,25 @@
-"""What the agent knows of the objects: H hypotheses of N oriCORN slots, from DEF's estimate or an oracle.
+"""What the agent knows of the objects: H hypotheses of N oriCORN slots, from the views or an oracle.
 
-DEF (the paper's Algorithm "Estimation"): B diffusion sample sets from the views, optionally refined
-by silhouette matching against f_seg's foreground (``refine_steps`` Adam steps, ``estimator.evaluate.
-make_refiner``), and the top H sets kept -- by refined mask IoU, or without refinement by the mean
-confidence of their kept slots (``Estimate.ranked``).
-Images of another size than the estimator's are resized to it, with the intrinsics scaled to match.
+``Perception(config)(images, intrinsics, extrinsics, boxes) -> Hypotheses``, by ``PerceptionConfig.method``:
 
-The oracle (evaluation's upper bound, and the demo's ``--oracle``) encodes each true object's
-surface cloud with f_enc, H = 1; it needs the env's ground truth and is labelled as such.
+- ``"hull"`` (the default): the segmentation net's foreground masks -> the visual hull over the
+  furniture (``estimator.hull``) -> one seed state per object (``estimator.seeds``: c, p from its
+  voxels, z = f_enc of its surface) -> B sample sets, the seeds and perturbed copies, each refined by
+  silhouette matching (Adam on the soft IoU between the foreground masks and the masks f_ray renders,
+  ``estimator.refine``) -> the top H by refined IoU. The defaults (B = H = 1, no refinement) are what
+  measured best: refinement against the shipped f_ray moved the seeds away from the objects.
+- ``"def"`` (the paper): B diffusion sample sets from pure noise, refined the same way against the
+  estimator's own f_seg masks, top H by IoU (without refinement by mean confidence).
+- ``"hull+def"``: DEF started from the hull's seeds (SDEdit: noised to an intermediate DDIM step,
+  then denoised), then refined and ranked as the hull's.
+
+Images of another size are resized (``fit_views``) with their intrinsics. The oracle (evaluation's
+upper bound, the demo's ``--oracle``) encodes each true object's surface cloud with f_enc, H = 1; it
+needs the env's ground truth and is labelled as such.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,17 +28,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from defcorn_agent.estimator.config import EstimatorInputError
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.scene import MAX_SLOTS, oracle_states, state_radius, true_objects
+from defcorn_env.conventions import validate_camera
+from defcorn_env.errors import InvalidCameraError
 from defcorn_env.paths import ASSETS_DIR
 
 SHIPPED_ESTIMATOR = ASSETS_DIR / "estimator"
-SOURCES = ("estimator", "oracle")
+METHODS = ("hull", "def", "hull+def")
+SOURCES = METHODS + ("oracle",)
 
 
 class EstimatorWeightsError(FileNotFoundError):
     """The estimator weights folder is missing or unreadable (the message says how to run without it)."""
+
+
+class PerceptionInputError(EstimatorInputError):
+    """Images, cameras or furniture boxes given to perception are malformed (the message names which)."""
+
+
+class NothingSeenError(PerceptionInputError):
+    """The views show no object: no foreground, or no object in the visual hull (the message says which)."""
 
 
 @dataclass(frozen=True)
@@ -38,7 +59,9 @@ class Hypotheses:
 
     states: ObjectState with leading (H, N), world frame; radius (H, N) bounding radii (m) about c;
     mask (H, N) bool, True where a slot holds an object; scores (H,) what ranked them (refined IoU or
-    mean confidence; 1 for the oracle); source "estimator" | "oracle"; seconds the estimation took.
+    mean confidence; 1 for the oracle); source one of SOURCES; seconds the estimation took;
+    confidence (H, N) per slot in [0, 1] (DEF's confidence head; the hull's from the object's volume;
+    1 for the oracle); foreground (V, H', W') the foreground probabilities it matched, None for the oracle.
     """
 
     states: ObjectState
@@ -47,6 +70,8 @@ class Hypotheses:
     scores: np.ndarray
     source: str
     seconds: float
+    confidence: np.ndarray | None = None
+    foreground: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -60,19 +85,72 @@ class Hypotheses:
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    """DEF's inference settings: B sample sets, top H, refinement (steps 0: none; stride in pixels)."""
+    """How objects are estimated (module docstring). B = num_samples sample sets, the top H = hypotheses kept.
 
-    num_samples: int = 32
-    hypotheses: int = 2
-    refine_steps: int = 100
-    refine_stride: int = 2
-    refine_sets: int | None = None  # refine only the sets of highest mean confidence (None: all B)
-    threshold: float | None = None  # slot confidence to keep it (default: the estimator's epsilon)
+    refine_steps Adam steps of silhouette matching (0: none) on every refine_stride-th pixel; refine_sets
+    refines only the first that many sets (DEF: the most confident; None: all). threshold: DEF's slot
+    confidence to keep it (None: the estimator's epsilon). The hull: voxel edge (m), the foreground
+    probability a voxel must exceed in every view that sees it, min_views, the least volume (m³) of an object;
+    perturbed sets move each seed by N(0, seed_shift) m and turn it by N(0, seed_turn) rad about z.
+    hull+def: def_first_step, the DDIM step the seeds are noised to. image_size (H, W): the masks' size.
+    """
+
+    method: str = "hull"
+    num_samples: int = 1
+    hypotheses: int = 1
+    refine_steps: int = 0
+    refine_stride: int = 4
+    refine_sets: int | None = None
+    threshold: float | None = None
     seed: int = 0
+    voxel: float = 0.01
+    hull_threshold: float = 0.5
+    min_views: int = 2
+    min_volume: float = 8e-6
+    seed_shift: float = 0.01
+    seed_turn: float = 0.3
+    def_first_step: int = 2
+    image_size: tuple[int, int] = (64, 112)
 
     def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.num_samples < 1 or not 1 <= self.hypotheses <= self.num_samples or self.refine_steps < 0:
             raise ValueError(f"need num_samples >= 1, 1 <= hypotheses <= num_samples, refine_steps >= 0: {self}")
+        if self.voxel <= 0 or not 0 < self.hull_threshold < 1 or self.min_views < 1 or self.min_volume < 0:
+            raise ValueError(f"need voxel > 0, 0 < hull_threshold < 1, min_views >= 1, min_volume >= 0: {self}")
+
+    @property
+    def min_voxels(self) -> int:
+        """The least voxel count of an object (``min_volume`` in voxels, at least 1)."""
+        return max(1, round(self.min_volume / self.voxel ** 3))
+
+    @classmethod
+    def paper(cls) -> "PerceptionConfig":
+        """The paper's estimation: DEF, B = 32 sample sets, 100 refinement steps, top H = 2."""
+        return cls(method="def", num_samples=32, hypotheses=2, refine_steps=100, refine_stride=2)
+
+
+def validate_views(images, intrinsics, extrinsics, boxes=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Numpy images (V, H, W, 3) uint8, intrinsics (V, 4), extrinsics (V, 4, 4) of one V >= 1 with sane
+    cameras, and (if given) boxes (P, 6) finite; PerceptionInputError naming the problem otherwise."""
+    images, intrinsics, extrinsics = np.asarray(images), np.asarray(intrinsics), np.asarray(extrinsics)
+    if images.ndim != 4 or images.shape[-1] != 3 or min(images.shape[:3], default=0) < 1:
+        raise PerceptionInputError(f"images must be (V, H, W, 3) with V, H, W >= 1, got shape {images.shape}")
+    if images.dtype != np.uint8:
+        raise PerceptionInputError(f"images must be uint8, got dtype {images.dtype}")
+    if intrinsics.shape != (len(images), 4) or extrinsics.shape != (len(images), 4, 4):
+        raise PerceptionInputError(f"{len(images)} images need intrinsics ({len(images)}, 4) and extrinsics "
+                                   f"({len(images)}, 4, 4), got {intrinsics.shape} and {extrinsics.shape}")
+    try:
+        validate_camera(intrinsics, extrinsics)
+    except InvalidCameraError as exc:
+        raise PerceptionInputError(f"bad camera: {exc}") from exc
+    if boxes is not None:
+        boxes = np.asarray(boxes)
+        if boxes.ndim != 2 or boxes.shape[1] != 6 or not np.all(np.isfinite(boxes)):
+            raise PerceptionInputError(f"boxes must be finite (P, 6) centre + half-sizes, got shape {boxes.shape}")
+    return images, intrinsics.astype(np.float32), extrinsics.astype(np.float32)
 
 
 def fit_views(images: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -89,57 +167,201 @@ def fit_views(images: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int])
     return out, intrinsics * scale
 
 
-class DefPerception:
-    """DEF's estimate of a scene: ``perception(images, intrinsics, extrinsics) -> Hypotheses``."""
+def perturbed_sets(key: jax.Array, states: ObjectState, count: int, shift: float, turn: float) -> ObjectState:
+    """(count, N, ...) sample sets from states (N, ...): the states themselves, then copies each slot of
+    which is moved by N(0, shift) m and turned by N(0, turn) rad about the vertical through its c."""
+    from defcorn_agent.estimator.refine import rigid_correction
 
-    def __init__(self, weights: str | Path | None, oricorn_params, oricorn_config: OricornConfig,
-                 config: PerceptionConfig = PerceptionConfig(), oricorn_encoder_sha256: str | None = None):
+    n = states.c.shape[0]
+    k_shift, k_turn = jax.random.split(key)
+    motion = jnp.concatenate([shift * jax.random.normal(k_shift, (count, n, 3)),
+                              jnp.zeros((count, n, 2)), turn * jax.random.normal(k_turn, (count, n, 1))], axis=-1)
+    motion = motion.at[0].set(0.0)
+    return jax.vmap(rigid_correction, in_axes=(None, 0))(states, motion)
+
+
+class Perception:
+    """``perception(images, intrinsics, extrinsics, boxes) -> Hypotheses`` (module docstring).
+
+    Models load at construction: the segmentation net (hull methods; ``segmenter`` folder, None = the
+    shipped one, False = none: every call must then give its foreground) and the DEF estimator (def
+    methods; ``estimator`` folder, None = the shipped one).
+    """
+
+    def __init__(self, oricorn_params, oricorn_config: OricornConfig, config: PerceptionConfig = PerceptionConfig(),
+                 estimator: str | Path | None = None, segmenter: str | Path | None | bool = None,
+                 oricorn_encoder_sha256: str | None = None, slots: int = MAX_SLOTS):
+        from defcorn_agent.oricorn.model import ray
+
+        self.config, self.slots = config, slots
+        self.oricorn_params, self.oricorn_config = oricorn_params, oricorn_config
+        self._ray_fn = functools.partial(ray, oricorn_params, config=oricorn_config)  # refine's jit keys on it
+        self.folders: dict[str, Path] = {}
+        self._segmenter = None
+        if config.method in ("hull", "hull+def") and segmenter is not False:
+            self._load_segmenter(segmenter)
+        if config.method in ("def", "hull+def"):
+            self._load_estimator(estimator, oricorn_encoder_sha256)
+
+    def _load_segmenter(self, folder) -> None:
+        from defcorn_agent.segmentation import SHIPPED_WEIGHTS, load_segmenter
+
+        params, config, _ = load_segmenter(folder)
+        self._segmenter = (params, config)
+        self.folders["segmenter"] = Path(folder) if folder is not None else SHIPPED_WEIGHTS
+
+    def _load_estimator(self, weights, oricorn_encoder_sha256) -> None:
         from defcorn_agent.checkpoint import CheckpointError
-        from defcorn_agent.estimator.evaluate import make_refiner
         from defcorn_agent.estimator.train import load_estimator
 
         folder = Path(weights) if weights is not None else SHIPPED_ESTIMATOR
         try:
-            self.params, self.estimator_config, _ = load_estimator(folder, oricorn_encoder_sha256)
+            self.estimator_params, self.estimator_config, _ = load_estimator(folder, oricorn_encoder_sha256)
         except CheckpointError as exc:
             raise EstimatorWeightsError(
                 f"no usable estimator weights at {folder} ({exc}). Give a weights folder (AgentConfig."
                 f"estimator_weights, or --estimator), or run with ground-truth states instead: --oracle") from exc
-        est = self.estimator_config
-        if (est.z_channels, est.num_rep_points) != (oricorn_config.z_channels, oricorn_config.num_rep_points):
+        est, ori = self.estimator_config, self.oricorn_config
+        if (est.z_channels, est.num_rep_points) != (ori.z_channels, ori.num_rep_points):
             raise EstimatorWeightsError(f"the estimator at {folder} predicts states of another oriCORN model "
                                         "(z_channels / num_rep_points differ from the oriCORN weights')")
-        self.config, self.folder = config, folder
-        self._refine = (make_refiner(self.params, est, oricorn_params, oricorn_config, config.refine_steps,
-                                     config.refine_stride, config.refine_sets) if config.refine_steps else None)
+        if self.config.method == "def" and est.num_slots != self.slots:
+            self.slots = est.num_slots
+        self.folders["estimator"] = folder
+
+    @property
+    def label(self) -> str:
+        """What the estimate is made from, for reports."""
+        return f"{self.config.method} ({', '.join(f'{k} {v}' for k, v in self.folders.items())})"
 
     @property
     def image_size(self) -> tuple[int, int]:
-        """(H, W) the estimator was trained on."""
-        return tuple(self.estimator_config.image_size)
+        """(H, W) the views are resized to."""
+        if self.config.method == "def":
+            return tuple(self.estimator_config.image_size)
+        return tuple(self.config.image_size)
 
-    def __call__(self, images, intrinsics, extrinsics, key: jax.Array | None = None) -> Hypotheses:
-        """Hypotheses (H, N) from views (V, H, W, 3) uint8 with intrinsics (V, 4), extrinsics (V, 4, 4)."""
-        from defcorn_agent.estimator.diffusion import estimate
-
+    def __call__(self, images, intrinsics, extrinsics, boxes=None, key: jax.Array | None = None,
+                 foreground: np.ndarray | None = None, boundary: np.ndarray | None = None) -> Hypotheses:
+        """Hypotheses (H, N) from views (V, H, W, 3) uint8 with intrinsics (V, 4), extrinsics (V, 4, 4) and the
+        furniture boxes (P, 6) (``obs["boxes"]``; the hull methods need them). ``foreground`` / ``boundary``
+        (V, H', W') probabilities at ``image_size`` replace the segmentation net's (e.g. true masks)."""
         start = time.perf_counter()
         cfg = self.config
+        images, intrinsics, extrinsics = validate_views(images, intrinsics, extrinsics, boxes)
+        if cfg.method != "def" and boxes is None:
+            raise PerceptionInputError(f"method {cfg.method!r} needs the furniture boxes (P, 6) (obs['boxes'])")
         rgb, intr = fit_views(images, intrinsics, self.image_size)
-        extr = np.asarray(extrinsics, np.float32)
         key = jax.random.PRNGKey(cfg.seed) if key is None else key
-        result = estimate(self.params, rgb, intr, extr, config=self.estimator_config, key=key,
-                          num_samples=cfg.num_samples, threshold=cfg.threshold)
-        if self._refine is not None:
-            record = {"rgb": rgb, "intrinsics": intr, "extrinsics": extr, "view_mask": np.ones(len(rgb), bool)}
-            result, iou = self._refine(record, result)
-            order = np.argsort(-iou, kind="stable")[:cfg.hypotheses]
-            best, scores = jax.tree.map(lambda x: x[order], result), iou[order]
+        if foreground is not None and np.shape(foreground) != rgb.shape[:3]:
+            raise PerceptionInputError(f"foreground masks are {np.shape(foreground)}, the views {rgb.shape[:3]}")
+        if cfg.method == "def":
+            states, mask, scores, confidence, target = self._def(rgb, intr, extrinsics, key)
         else:
-            best = result.ranked(cfg.hypotheses)
-            scores = best.set_scores()
-        states = jax.block_until_ready(best.states)
-        return Hypotheses(states, state_radius(states), np.asarray(best.keep), np.asarray(scores), "estimator",
-                          time.perf_counter() - start)
+            states, mask, scores, confidence, target = self._from_seeds(
+                rgb, intr, extrinsics, np.asarray(boxes, np.float32), key, foreground, boundary)
+        states = jax.block_until_ready(states)
+        return Hypotheses(states, state_radius(states), np.asarray(mask), np.asarray(scores), cfg.method,
+                          time.perf_counter() - start, np.asarray(confidence),
+                          None if target is None else np.asarray(target))
+
+    # ------------------------------------------------------------------ methods
+    def segment(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Foreground and boundary probabilities (V, H, W) of the segmentation net for rgb (V, H, W, 3) uint8."""
+        if self._segmenter is None:
+            raise PerceptionInputError("this Perception has no segmentation net (segmenter=False): give foreground")
+        fg, boundary = _segment(*self._segmenter[:1], jnp.asarray(rgb), self._segmenter[1])
+        return np.asarray(fg), np.asarray(boundary)
+
+    def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary):
+        from defcorn_agent.estimator.hull import blobs, hull_objects, visual_hull
+        from defcorn_agent.estimator.seeds import seed_states
+
+        cfg = self.config
+        if foreground is None:
+            foreground, predicted_boundary = self.segment(rgb)
+            boundary = predicted_boundary if boundary is None else boundary
+        if not np.any(foreground > cfg.hull_threshold):
+            raise NothingSeenError(f"no foreground above {cfg.hull_threshold} in any view: nothing to estimate "
+                                   "(are objects in sight?)")
+        view_mask = np.ones(len(rgb), bool)
+        hull = visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, cfg.voxel, cfg.hull_threshold,
+                           cfg.min_views)
+        objects = hull_objects(hull, blobs(foreground, boundary, cfg.hull_threshold), extrinsics[:, :3, 3],
+                               cfg.min_voxels)
+        if not objects:
+            raise NothingSeenError(f"the visual hull holds no object of >= {cfg.min_volume * 1e6:g} cm³: the views' "
+                                   "foreground does not meet above the furniture")
+        seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel, self.slots,
+                                     seed=cfg.seed)
+        set_key, def_key = jax.random.split(key)
+        sets = perturbed_sets(set_key, seeds, cfg.num_samples, cfg.seed_shift, cfg.seed_turn)
+        if cfg.method == "hull+def":
+            from defcorn_agent.estimator.diffusion import sample_from_seeds
+
+            est_rgb, est_intr = fit_views(rgb, intrinsics, tuple(self.estimator_config.image_size))
+            first = jax.tree.map(lambda x: x[0], sets)
+            estimate = sample_from_seeds(self.estimator_params, def_key, est_rgb, est_intr, extrinsics, first,
+                                         jnp.asarray(mask), self.estimator_config, cfg.num_samples,
+                                         cfg.def_first_step)
+            sets = estimate.states
+        masks = np.broadcast_to(mask, (cfg.num_samples, self.slots))
+        confidence = np.broadcast_to(confidence, masks.shape)
+        return self._refine_and_rank(sets, masks, confidence, foreground, intrinsics, extrinsics, None)
+
+    def _def(self, rgb, intrinsics, extrinsics, key):
+        from defcorn_agent.estimator.diffusion import estimate
+
+        cfg, est = self.config, self.estimator_config
+        result = estimate(self.estimator_params, rgb, intrinsics, extrinsics, config=est, key=key,
+                          num_samples=cfg.num_samples, threshold=cfg.threshold)
+        result = result.ranked(cfg.refine_sets)
+        foreground = None
+        if cfg.refine_steps:
+            foreground = np.asarray(_def_foreground(self.estimator_params, jnp.asarray(rgb), jnp.asarray(intrinsics),
+                                                    jnp.asarray(extrinsics), est))
+        return self._refine_and_rank(result.states, np.asarray(result.keep), np.asarray(result.confidence),
+                                     foreground, intrinsics, extrinsics, result.set_scores())
+
+    def _refine_and_rank(self, sets: ObjectState, masks: np.ndarray, confidence: np.ndarray, foreground, intrinsics,
+                         extrinsics, unrefined_scores):
+        """The top H of B sets (B, N) by refined soft IoU against ``foreground`` (or, without refinement steps,
+        by ``unrefined_scores``, None meaning set order); returns states (H, N), masks (H, N), scores (H,),
+        slot confidences (H, N) and the foreground."""
+        from defcorn_agent.estimator.refine import refine
+
+        cfg = self.config
+        top = min(cfg.hypotheses, masks.shape[0])
+        if cfg.refine_steps and foreground is not None:
+            # only the slots in use (rounded up to 4, 8, 16, ...: few compilations) are rendered
+            live = min(masks.shape[1], max(4, 1 << int(np.ceil(np.log2(max(masks.sum(1).max(), 1))))))
+            head = jax.tree.map(lambda x: x[:, :live], sets)
+            out = refine(self._ray_fn, head, jnp.asarray(masks[:, :live]), jnp.asarray(foreground),
+                         jnp.asarray(intrinsics), jnp.asarray(extrinsics), steps=cfg.refine_steps,
+                         stride=cfg.refine_stride, top_h=top)
+            order, scores = np.asarray(out.top), np.asarray(out.iou)[np.asarray(out.top)]
+            sets = jax.tree.map(lambda a, b: jnp.concatenate([a, b[:, live:]], axis=1), out.states, sets)
+        else:
+            base = np.arange(masks.shape[0], 0, -1, dtype=np.float32) if unrefined_scores is None else unrefined_scores
+            order = np.argsort(-np.asarray(base), kind="stable")[:top]
+            scores = np.asarray(base)[order]
+        return jax.tree.map(lambda x: x[order], sets), masks[order], scores, confidence[order], foreground
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _segment(params, rgb, config):
+    from defcorn_agent.segmentation import segment
+
+    fg, boundary = segment(params, rgb, config)
+    return jax.nn.sigmoid(fg), jax.nn.sigmoid(boundary)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _def_foreground(params, rgb, intrinsics, extrinsics, config):
+    from defcorn_agent.estimator import model
+
+    cameras = model.make_cameras(intrinsics, extrinsics)
+    return jax.nn.sigmoid(model.segment(params, model.image_features(params, rgb, cameras, config), config))
 
 
 def oracle_hypotheses(params, config: OricornConfig, object_specs: list[dict], object_poses,
@@ -157,4 +379,8 @@ def oracle_hypotheses(params, config: OricornConfig, object_specs: list[dict], o
     states = jax.block_until_ready(jax.tree.map(pad, states))
     radius = np.concatenate([objects.radius, np.zeros(slots - count, np.float32)])[None]
     mask = (np.arange(slots) < count)[None]
-    return Hypotheses(states, radius, mask, np.ones(1), "oracle", time.perf_counter() - start)
+    return Hypotheses(states, radius, mask, np.ones(1), "oracle", time.perf_counter() - start, mask.astype(np.float32))
+
+
+__all__ = ["EstimatorWeightsError", "Hypotheses", "METHODS", "NothingSeenError", "Perception", "PerceptionConfig", "PerceptionInputError",
+           "SOURCES", "fit_views", "oracle_hypotheses", "perturbed_sets", "validate_views"]

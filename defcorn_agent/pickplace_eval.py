@@ -52,7 +52,8 @@ class PickPlaceEvalConfig:
     size: tuple[int, int] = (64, 112)  # camera images (H, W): the estimator's
     templates: tuple[str, ...] = TEMPLATES  # cycled over the episodes
     oracle: bool = False
-    estimator: Path | None = None  # None: the agent's (the shipped weights by default)
+    perception: str | None = None  # without oracle: PerceptionConfig.method (None: the agent's, the hull by default)
+    estimator: Path | None = None  # DEF's weights (None: the agent's, the shipped ones by default)
     threshold: float | None = None  # the estimator's slot confidence to keep (None: its epsilon)
     minutes: float | None = None  # stop after the round of episodes in which this budget runs out
     workers: int = 1
@@ -216,10 +217,15 @@ def paper_numbers() -> dict:
 
 
 def make_agent(config: PickPlaceEvalConfig) -> DefCornAgent:
-    """The agent of ``config`` (its ``estimator`` and ``threshold`` over ``config.agent``'s)."""
+    """The agent of ``config`` (its ``perception``, ``estimator`` and ``threshold`` over ``config.agent``'s)."""
+    from dataclasses import replace
+
     from defcorn_agent.agent import AgentConfig, DefCornAgent
 
-    return DefCornAgent((config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold))
+    agent = (config.agent or AgentConfig()).with_estimator(config.estimator, config.threshold)
+    if config.perception is not None:
+        agent = replace(agent, perception=replace(agent.perception, method=config.perception))
+    return DefCornAgent(agent)
 
 
 def evaluate_pickplace(config: PickPlaceEvalConfig, agent: DefCornAgent | None = None,
@@ -243,7 +249,7 @@ def evaluate_pickplace(config: PickPlaceEvalConfig, agent: DefCornAgent | None =
     finally:
         envs.close()
     device = jax.devices()[0]
-    return {"task": "pickplace", "perception": "oracle" if config.oracle else f"estimator {agent.perception.folder}",
+    return {"task": "pickplace", "perception": "oracle" if config.oracle else agent.perception.label,
             "scene": config.scene, "views": config.views, "image_size": list(config.size),
             "templates": list(config.templates), **summarize(rows),
             "seeds": sorted([r["seed"] for r in rows] + [s["seed"] for s in skipped]), "skipped": skipped,
@@ -298,8 +304,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=int, nargs=2, default=d.size, metavar=("H", "W"), help="camera image size")
     parser.add_argument("--templates", nargs="+", choices=TEMPLATES, default=list(d.templates), metavar="TEMPLATE",
                         help=f"command templates, cycled over the episodes (default all: {' '.join(TEMPLATES)})")
-    parser.add_argument("--oracle", action="store_true", help="plan on ground-truth object states, not DEF's")
-    parser.add_argument("--estimator", type=Path, default=None, help="estimator weights (default assets/estimator)")
+    parser.add_argument("--oracle", action="store_true", help="plan on ground-truth object states, not estimated ones")
+    parser.add_argument("--perception", choices=("hull", "def", "hull+def"), default=None,
+                        help="how objects are estimated from the images (default: the agent's, hull)")
+    parser.add_argument("--estimator", type=Path, default=None, help="DEF weights (default assets/estimator)")
     parser.add_argument("--threshold", type=float, default=None,
                         help="slot confidence the estimator must exceed (default: its epsilon)")
     parser.add_argument("--minutes", type=float, default=None, help="stop after the round in which this runs out")
@@ -312,6 +320,6 @@ def run(args: argparse.Namespace) -> dict:
     """``defcorn-eval pickplace``: the numbers as a dict."""
     config = PickPlaceEvalConfig(episodes=args.episodes, seed=args.seed, scene=args.scene, views=args.views,
                                  size=tuple(args.size), templates=tuple(args.templates), oracle=args.oracle,
-                                 estimator=args.estimator, threshold=args.threshold, minutes=args.minutes,
+                                 perception=args.perception, estimator=args.estimator, threshold=args.threshold, minutes=args.minutes,
                                  workers=args.workers)
     return evaluate_pickplace(config, progress=not args.no_progress)

@@ -6,7 +6,7 @@
 # Stages (minutes from the environment, defaults in brackets):
 #   1. benchmarks/pipeline.py, alone on the GPU: PIPELINE_SCENES [6] table scenes with the estimator and
 #      DEF-oriON beside, and (PIPELINE_ORACLE [1]) the same with oracle states
-#   2. together, each for BENCH_MINUTES [5]: defcorn-eval pickplace (oracle and estimator, ENV_WORKERS [4]
+#   2. together, each for BENCH_MINUTES [5]: defcorn-eval pickplace (oracle and from the images, ENV_WORKERS [4]
 #      envs each), grasp and motion (oracle + estimated states), grounding among estimates
 # Products (top of runs/results): results.tgz (every JSON, Markdown table and log).
 set -u
@@ -32,8 +32,8 @@ bench() {  # name, command...
 }
 bench pickplace_oracle pickplace --oracle --episodes 200 --workers "${ENV_WORKERS:-4}" &
 bench pickplace_estimator pickplace --episodes 200 --workers "${ENV_WORKERS:-4}" &
-bench grasp grasp --scenes 200 --estimator assets/estimator --samples 8 &
-bench motion motion --scenes 200 --estimator assets/estimator --samples 8 --orion-scenes 2 &
+bench grasp grasp --scenes 200 --perception hull &
+bench motion motion --scenes 200 --perception hull --orion-scenes 2 &
 { [ -f runs/scenes_test/manifest.json ] || python -m defcorn_env.datagen.cli scenes --out runs/scenes_test --split test --shards 1 --seed 7 --workers 2 \
     --no-progress > "$logs/scenes_test.log" 2>&1
   timeout "$limit" "${eval_cli[@]}" grounding --data runs/scenes_test --scenes 30 --timing-scenes 3 \

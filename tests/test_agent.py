@@ -12,7 +12,7 @@ from defcorn_agent.checkpoint import save
 from defcorn_agent.estimator import config as estimator_configs
 from defcorn_agent.estimator import model as estimator_model
 from defcorn_agent.grounding.commands import CommandError, UnknownPhraseError
-from defcorn_agent.perception import DefPerception, EstimatorWeightsError, oracle_hypotheses
+from defcorn_agent.perception import EstimatorWeightsError, Perception, PerceptionConfig, oracle_hypotheses
 
 @pytest.fixture(scope="module")
 def estimator_weights(tmp_path_factory):
@@ -33,21 +33,43 @@ def json_ready(d: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def agent(estimator_weights, small_agent_config):
-    return DefCornAgent(dataclasses.replace(small_agent_config, estimator_weights=estimator_weights))
+def agent(small_agent_config):
+    return DefCornAgent(small_agent_config)
+
+
+@pytest.fixture(scope="module")
+def def_agent(estimator_weights, small_agent_config):
+    """The agent with DEF's perception on the all-zero estimator."""
+    perception = dataclasses.replace(small_agent_config.perception, method="def")
+    return DefCornAgent(dataclasses.replace(small_agent_config, estimator_weights=estimator_weights,
+                                            perception=perception))
 
 
 def test_acts_on_the_observation_alone(agent, agent_env):
-    obs, _ = agent_env.reset(seed=6, options={"template": "fetch"})  # the info is withheld from the agent
+    obs, info = agent_env.reset(seed=6, options={"template": "fetch"})  # the info is withheld from the agent
     agent.reset()
     action = agent.act(obs)
     assert agent_env.action_space.contains({"path": np.pad(action["path"], ((0, 64 - len(action["path"])), (0, 0)),
                                                            mode="edge"), "gripper": action["gripper"]})
     agent_env.step(action)  # the env accepts it
-    plan = agent.last_plan  # the zero estimator keeps no object: grounding fails, and the agent holds still
-    assert plan.hypotheses.source == "estimator" and plan.hypotheses.states.c.shape[:2] == (2, 16)
-    assert plan.times["estimation"] > 0 and plan.failure.startswith("grounding")
-    np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
+    plan = agent.last_plan
+    hyp = plan.hypotheses
+    assert hyp.source == "hull" and hyp.states.c.shape[:2] == (2, 16) and plan.times["estimation"] > 0
+    # the target the command names was estimated from the images, near its true centroid
+    target = info["object_poses"][info["command"]["target_index"], :3]
+    centres = np.asarray(hyp.states.c[0])[hyp.mask[0]]
+    assert np.linalg.norm(centres - target, axis=1).min() < 0.05
+    if plan.ok:
+        np.testing.assert_allclose(action["path"][0], obs["qpos"][:7], atol=0.05)   # the reach starts where the arm is
+    else:
+        np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
+
+
+def test_the_zero_estimator_keeps_nothing_and_grounding_fails(def_agent, agent_env):
+    obs, _ = agent_env.reset(seed=6, options={"template": "fetch"})
+    plan = def_agent.plan(obs)
+    assert plan.hypotheses.source == "def" and plan.hypotheses.states.c.shape[:2] == (2, 16)
+    assert plan.failure.startswith("grounding")
 
 
 def test_plan_reports_every_stage_with_oracle_states(agent, agent_env):
@@ -76,12 +98,20 @@ def test_unknown_phrases_and_forms_are_clear_errors(agent, agent_env):
 
 def test_missing_estimator_weights_name_the_oracle_option(agent, tmp_path):
     with pytest.raises(EstimatorWeightsError, match="--oracle"):
-        DefPerception(tmp_path / "none", agent.params, agent.oricorn_config)
+        Perception(agent.params, agent.oricorn_config, PerceptionConfig(method="def"), estimator=tmp_path / "none")
 
 
 def test_estimator_of_other_oricorn_weights_is_refused(agent):
     with pytest.raises(EstimatorWeightsError, match="other oriCORN weights"):
-        DefPerception(None, agent.params, agent.oricorn_config, oricorn_encoder_sha256="0" * 64)
+        Perception(agent.params, agent.oricorn_config, PerceptionConfig(method="hull+def"),
+                   oricorn_encoder_sha256="0" * 64)
+
+
+def test_missing_segmentation_weights_are_a_typed_error(agent, tmp_path):
+    from defcorn_agent.segmentation import SegmentationWeightsError
+
+    with pytest.raises(SegmentationWeightsError):
+        Perception(agent.params, agent.oricorn_config, PerceptionConfig(), segmenter=tmp_path / "none")
 
 
 def test_hold_action_stays_put(agent_env):

@@ -1,4 +1,5 @@
-"""defcorn-demo: an oracle episode end to end writes its report folder; commands are matched to the scene."""
+"""defcorn-demo: an episode from the images and an oracle one write their report folders; a failure says why and
+exits non-zero; bad options are refused before any model loads; commands are matched to the scene."""
 import json
 import subprocess
 import sys
@@ -6,7 +7,7 @@ import sys
 import gymnasium as gym
 import pytest
 
-from defcorn_agent.demo import DemoConfig, DemoError, run_demo, scene_command
+from defcorn_agent.demo import DemoConfig, DemoError, check_config, failure_reason, main, run_demo, scene_command
 
 REPORT = ("report.md", "summary.json", "views.png", "estimate.png", "grounding.png", "outcome.png")
 
@@ -17,7 +18,9 @@ def test_oracle_demo_writes_the_report(tmp_path, small_agent_config):
                                   size=(48, 84), cache_dir=None, progress=False, agent=small_agent_config))
     assert all((out / name).exists() for name in REPORT)
     report = (out / "report.md").read_text()
-    assert "ORACLE" in report and "Fetch the can." in report and ("SUCCEEDED" in report or "FAILED" in report)
+    assert "ORACLE" in report and "Fetch the can." in report
+    verdict = "SUCCEEDED" if summary["episode"]["success"] else "FAILED"
+    assert f"**Result: {verdict}**" in report and ("**Why:**" in report) == (not summary["episode"]["success"])
     stored = json.loads((out / "summary.json").read_text())
     assert stored["oracle"] and stored["plan"]["command"] == "Fetch the can."
     assert set(stored["plan"]["times_s"]) >= {"estimation", "grounding", "grasp"}
@@ -43,4 +46,41 @@ def test_a_command_must_name_objects_of_the_scene():
 def test_module_entry_point_prints_its_options():
     out = subprocess.run([sys.executable, "-m", "defcorn_agent.demo", "--help"], capture_output=True, text=True,
                          timeout=120)
-    assert out.returncode == 0 and "--oracle" in out.stdout and "--command" in out.stdout
+    assert out.returncode == 0 and "--oracle" in out.stdout and "--perception" in out.stdout
+
+
+def test_demo_from_the_images_estimates_the_objects(tmp_path, small_agent_config):
+    out = tmp_path / "images"
+    summary = run_demo(DemoConfig(out=out, seed=6, scene="table", views=2, command="Fetch the can.", size=(48, 84),
+                                  cache_dir=None, progress=False, agent=small_agent_config))
+    assert not summary["oracle"] and summary["mode"].startswith("estimated from the 2 views: hull")
+    perception = summary["plan"]["perception"]
+    assert perception["source"] == "hull" and perception["objects_per_hypothesis"][0] >= 1
+    report = (out / "report.md").read_text()
+    assert "ORACLE" not in report and ("**Why:**" in report) == (not summary["episode"]["success"])
+
+
+class _Plan:
+    def __init__(self, failure=None, actions=4):
+        self.failure, self.ok, self.actions = failure, failure is None, [None] * actions
+
+
+def test_failure_reasons_come_from_the_stage_or_the_held_flags():
+    steps = lambda *held: [{"held": h} for h in held]  # noqa: E731
+    assert failure_reason(_Plan(), {"success": True, "steps": steps(False, True, True, False)}) is None
+    assert "grasp: no free grasp" in failure_reason(_Plan("grasp: no free grasp"), {"success": False, "steps": []})
+    assert "held nothing" in failure_reason(_Plan(), {"success": False, "steps": steps(False, False)})
+    assert "dropped during the carry" in failure_reason(_Plan(), {"success": False, "steps": steps(False, True, False)})
+    assert "dropped during the lift" in failure_reason(_Plan(actions=3), {"success": False,
+                                                                          "steps": steps(False, True, False)})
+    assert "misplaced" in failure_reason(_Plan(), {"success": False, "steps": steps(False, True, True, False)})
+
+
+def test_bad_options_are_refused_before_any_model_loads(capsys):
+    for argv, message in ((["--views", "9"], "--views must lie in 2..5"), (["--objects", "0"], "--objects"),
+                          (["--estimator", "/nonexistent"], "is not a folder")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv + ["--no-progress"])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(DemoError, match="--perception"):
+        check_config(DemoConfig(perception="magic"))

@@ -202,3 +202,18 @@ def test_estimate_rejects_bad_options():
         diffusion.estimate(None, rgb, intrinsics, extrinsics, mask, config=CFG, num_samples=0)
     with pytest.raises(EstimatorInputError, match="scene_center"):
         diffusion.estimate(None, rgb, intrinsics, extrinsics, mask, config=CFG, scene_center=[0.0, np.nan, 1.0])
+
+
+def test_sampling_from_seeds_keeps_the_seeded_slots_and_starts_near_them():
+    rgb, intrinsics, extrinsics, _ = scene()
+    cameras = model.make_cameras(intrinsics[:2], extrinsics[:2])
+    x0 = jax.random.normal(jax.random.PRNGKey(5), (CFG.num_slots, CFG.state_dim)) * 0.3
+    seeds = unflatten_state(x0, cameras.center, CFG)
+    seed_mask = jnp.arange(CFG.num_slots) < 2
+    est = diffusion.sample_from_seeds(params_for("def"), jax.random.PRNGKey(0), rgb[:2], intrinsics[:2], extrinsics[:2],
+                                      seeds, seed_mask, CFG, num_samples=B, first_step=CFG.diffusion_steps - 1)
+    assert est.states.c.shape == (B, CFG.num_slots, 3) and np.all(np.isfinite(np.asarray(est.states.z)))
+    np.testing.assert_array_equal(np.asarray(est.keep), np.broadcast_to(np.asarray(seed_mask), (B, CFG.num_slots)))
+    with pytest.raises(ValueError, match="first_step"):
+        diffusion.sample_from_seeds(params_for("def"), jax.random.PRNGKey(0), rgb[:2], intrinsics[:2], extrinsics[:2],
+                                    seeds, seed_mask, CFG, num_samples=1, first_step=CFG.diffusion_steps)

@@ -114,5 +114,5 @@ def test_oracle_estimation_scores_the_training_targets(setup, tmp_path, capsys):
     result = json.loads((tmp_path / "oracle.json").read_text())
     assert result["variant"] == "oracle targets" and result["num_scenes"] == 2
     assert result["num_predictions"] == result["num_ground_truth"] >= 2  # every true object, once
-    with pytest.raises(SystemExit, match="exactly one of --weights and --oracle"):
-        agent_cli.eval_main(["estimation", "--data", str(root / "scenes")])
+    with pytest.raises(SystemExit, match="--true-masks is for the hull methods"):
+        agent_cli.eval_main(["estimation", "--method", "def", "--true-masks", "--data", str(root / "scenes")])

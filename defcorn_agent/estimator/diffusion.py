@@ -113,9 +113,12 @@ def initial_state(params, key: jax.Array, config: EstimatorConfig) -> jax.Array:
     return jax.random.normal(key, (config.num_slots, config.state_dim))
 
 
-def _chain(params, key, features, cameras: Cameras, threshold, config: EstimatorConfig):
-    """One sample set: normalised x0_hat (N, K) and confidences (N,) after the last step."""
+def _chain(params, key, features, cameras: Cameras, threshold, config: EstimatorConfig, start=None, first_step: int = 0):
+    """One sample set: normalised x0_hat (N, K) and confidences (N,) after the last step.
+
+    ``start`` (N, K): the state at DDIM step ``first_step`` (default: the sampler's own start at step 0)."""
     times, next_times = inference_times(config)
+    times, next_times = times[first_step:], next_times[first_step:]
     init_key, key = jax.random.split(key)
     keys = jax.random.split(key, len(times))
 
@@ -127,8 +130,37 @@ def _chain(params, key, features, cameras: Cameras, threshold, config: Estimator
         x_next = jnp.where(t_next >= 0, renew_slots(step_key, x_next, confidence, threshold), x_next)
         return x_next, (x0, confidence)
 
-    _, (x0s, confidences) = jax.lax.scan(step, initial_state(params, init_key, config), (times, next_times, keys))
+    x_start = initial_state(params, init_key, config) if start is None else start
+    _, (x0s, confidences) = jax.lax.scan(step, x_start, (times, next_times, keys))
     return x0s[-1], confidences[-1]
+
+
+@functools.partial(jax.jit, static_argnames=("config", "num_samples", "first_step"))
+def sample_from_seeds(params, key, rgb, intrinsics, extrinsics, seeds: ObjectState, seed_mask, config: EstimatorConfig,
+                      num_samples: int = 1, first_step: int = 2) -> Estimate:
+    """SDEdit from given states: the seeded slots (seeds with leading (N,), world frame; seed_mask (N,) bool)
+    are noised to DDIM step ``first_step`` of ``inference_times`` (0 = pure noise, T - 1 = the last step), the
+    other slots start from noise, and the remaining steps denoise them, B = ``num_samples`` sets in parallel.
+
+    No slot is renewed on the way, and ``keep`` is the seed mask: the seeds say which slots hold objects,
+    DEF how they look. rgb (V, H, W, 3) at the estimator's size, intrinsics (V, 4), extrinsics (V, 4, 4).
+    """
+    if not 0 <= first_step < config.diffusion_steps:
+        raise ValueError(f"first_step must lie in [0, {config.diffusion_steps}), got {first_step}")
+    cameras = make_cameras(intrinsics, extrinsics)
+    features = image_features(params, rgb, cameras, config)
+    x0 = flatten_state(seeds, cameras.center, config)
+    t = inference_times(config)[0][first_step]
+
+    def chain(k):
+        noise_key, noisy_key, chain_key = jax.random.split(k, 3)
+        start = jnp.where(seed_mask[:, None], q_sample(noisy_key, x0, t, config),
+                          jax.random.normal(noise_key, x0.shape, x0.dtype))
+        return _chain(params, chain_key, features, cameras, -1.0, config, start, first_step)
+
+    x, confidence = jax.vmap(chain)(jax.random.split(key, num_samples))
+    keep = jnp.broadcast_to(jnp.asarray(seed_mask, bool), confidence.shape)
+    return Estimate(unflatten_state(x, cameras.center, config), confidence, keep)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "num_samples"))

@@ -26,7 +26,8 @@ from defcorn_agent.oricorn.state import ObjectState
 from defcorn_env.objects import CATEGORIES
 
 PAPER = {"AP25": 0.528, "AP50": 0.109, "total_s": 0.349}   # DEF-oriCORN, the paper's estimation table
-TARGETS = {"AP25": 0.70, "AP50": 0.30, "total_s": 0.10}    # this project's, on one GPU
+TARGETS = {"AP25": 0.70, "AP50": 0.30, "total_s": 0.10,      # this project's, on one GPU
+           "centre_error_median_m": 0.015, "within_2cm": 0.85, "phantom_share": 0.10}
 
 
 def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig, steps: int = 100,
@@ -67,7 +68,8 @@ def _score_scenes(predict: Callable[[int, dict], tuple[ObjectState, np.ndarray, 
                   seed: int, progress: bool, minutes: float | None) -> dict:
     """evaluate_scenes' numbers over (up to ``max_scenes``) scenes of a folder, stopping after the scene in
     which ``minutes`` of wall time run out. predict(i, record) -> (states with leading (N,), kept slot
-    indices, their confidences); each kept slot becomes a cloud sampled from f_occ."""
+    indices, their confidences); each kept slot becomes a cloud sampled from f_occ; ``centre_metrics`` of the
+    kept slots' c against the true centroids join the numbers."""
     from tqdm import tqdm
 
     from defcorn_env.datagen import ShardLoader
@@ -76,7 +78,7 @@ def _score_scenes(predict: Callable[[int, dict], tuple[ObjectState, np.ndarray, 
     clouds = jax.jit(jax.vmap(lambda s, k: occupancy_point_cloud(occ_fn, s, k, num_points)))
     loader = ShardLoader(scenes, 1, shuffle=False, device_put=False)
     total = loader.num_items if max_scenes is None else min(max_scenes, loader.num_items)
-    preds, confs, gts, cats = [], [], [], []
+    preds, confs, gts, cats, centres, truths = [], [], [], [], [], []
     key, deadline = jax.random.PRNGKey(seed), time.perf_counter() + 60 * (minutes if minutes is not None else np.inf)
     for i, batch in enumerate(tqdm(loader, total=total, desc="estimation", disable=not progress)):
         if i >= total or (i and time.perf_counter() > deadline):
@@ -90,7 +92,9 @@ def _score_scenes(predict: Callable[[int, dict], tuple[ObjectState, np.ndarray, 
         valid = np.flatnonzero(record["object_mask"])
         gts.append([record["points"][k] for k in valid])
         cats.append([CATEGORIES[int(record["category"][k])] for k in valid])
-    return evaluate_scenes(preds, confs, gts, cats)
+        centres.append(np.asarray(states.c)[kept])
+        truths.append(record["centroid"][valid])
+    return {**evaluate_scenes(preds, confs, gts, cats), **centre_metrics(centres, truths)}
 
 
 def evaluate_estimator(params, config: EstimatorConfig, oricorn_params, oricorn_config: OricornConfig,
@@ -153,6 +157,87 @@ def evaluate_targets(oricorn_params, oricorn_config: OricornConfig, scenes: str 
     numbers = _score_scenes(predict, oricorn_params, oricorn_config, scenes, max_scenes, num_points, seed,
                             progress, minutes)
     return {**numbers, "variant": "oracle targets", "device": _device(), "paper": PAPER, "targets": TARGETS}
+
+
+MATCH_RADIUS = 0.05  # m: a predicted centre within this of a true centroid (Hungarian) is that object's
+
+
+def centre_metrics(predicted: list[np.ndarray], true: list[np.ndarray], radius: float = MATCH_RADIUS) -> dict:
+    """Centre accuracy over scenes: per scene predicted centres (P, 3) and true centroids (K, 3) are
+    matched by the Hungarian method on distance; pairs farther than ``radius`` do not count.
+
+    Returns the median matched error (m), the share of objects matched within 2 cm and within ``radius``,
+    the objects left unmatched (missed or merged into another's estimate) and the predictions left
+    unmatched (phantoms, or pieces of a split object), with their share of all predictions.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    errors, objects, predictions, matched = [], 0, 0, 0
+    for pred, gt in zip(predicted, true):
+        pred, gt = np.asarray(pred).reshape(-1, 3), np.asarray(gt).reshape(-1, 3)
+        objects, predictions = objects + len(gt), predictions + len(pred)
+        if not len(pred) or not len(gt):
+            continue
+        cost = np.linalg.norm(gt[:, None] - pred[None], axis=-1)
+        rows, cols = linear_sum_assignment(cost)
+        close = cost[rows, cols] <= radius
+        matched += int(close.sum())
+        errors += cost[rows, cols][close].tolist()
+    errors = np.asarray(errors)
+    return {"objects": objects, "predictions": predictions, "matched": matched,
+            "centre_error_median_m": float(np.median(errors)) if len(errors) else float("nan"),
+            "within_2cm": float((errors <= 0.02).sum() / max(objects, 1)),
+            "recall_matched": matched / max(objects, 1),
+            "unmatched_objects": objects - matched, "unmatched_predictions": predictions - matched,
+            "phantom_share": (predictions - matched) / max(predictions, 1)}
+
+
+def evaluate_perception(perception, oricorn_params, oricorn_config: OricornConfig, scenes: str | Path,
+                        max_scenes: int | None = None, true_masks: bool = False, num_points: int = 512,
+                        seed: int = 0, progress: bool = True, minutes: float | None = None) -> dict:
+    """The benchmark numbers of a ``perception.Perception`` (any method) over the scenes of a folder: AP and
+    Chamfer (``evaluate_scenes``), ``centre_metrics``, and the seconds per scene (after a warm-up scene).
+
+    The best hypothesis is scored, every slot it keeps at its confidence (``Hypotheses.confidence``). ``true_masks``: the hull carves the scenes' true foreground masks instead of the
+    segmentation net's (the ceiling of the masks; the boundaries come from the true instance masks).
+    A scene in which perception sees nothing (``NothingSeenError``) counts with no prediction.
+    """
+    from defcorn_agent.perception import NothingSeenError
+    from defcorn_env.scenes.spec import SceneSpec
+    from defcorn_env.tasks.motion import box_array
+
+    times, nothing = [], []
+    empty = ObjectState(z=np.zeros((1, 1, 8, oricorn_config.z_channels), np.float32), c=np.zeros((1, 1, 3), np.float32),
+                        p=np.zeros((1, 1, oricorn_config.num_rep_points, 3), np.float32))
+
+    def predict(i: int, record: dict):
+        views = np.flatnonzero(record["view_mask"])
+        args = (record["rgb"][views], record["intrinsics"][views], record["extrinsics"][views],
+                box_array(SceneSpec.from_json(str(record["scene_json"]))))
+        extra = {}
+        if true_masks:
+            from defcorn_agent.segmentation import boundary_target
+
+            masks = record["masks"][views]
+            extra = {"foreground": (masks > 0).astype(np.float32),
+                     "boundary": np.asarray(boundary_target(masks), np.float32)}
+        try:
+            if i == 0:
+                perception(*args, **extra)  # compile outside the timings
+            hyp = perception(*args, **extra)
+        except NothingSeenError:
+            nothing.append(i)
+            return jax.tree.map(lambda x: x[0], empty), np.zeros(0, int), np.zeros(0)
+        times.append(hyp.seconds)
+        kept = np.flatnonzero(hyp.mask[0])
+        return jax.tree.map(lambda x: x[0], hyp.states), kept, hyp.confidence[0, kept]
+
+    numbers = _score_scenes(predict, oricorn_params, oricorn_config, scenes, max_scenes, num_points, seed,
+                            progress, minutes)
+    return {**numbers, "total_s": float(np.mean(times)) if times else float("nan"),
+            "method": perception.config.method, "true_masks": true_masks, "num_scenes_timed": len(times),
+            "scenes_with_nothing_seen": nothing,
+            "device": _device(), "paper": PAPER, "targets": TARGETS}
 
 
 def _device() -> str:

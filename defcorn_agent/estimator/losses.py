@@ -11,7 +11,17 @@ States are oriCORN ``ObjectState``s in world units (metres). The distance betwee
 * the z term is the MEAN squared difference over the (8, D) entries, not the Frobenius sum, so
   α_z = 1 does not grow with D (with the sum, D = 32 would put 256 terms against a handful).
 
-The same ``state_distance`` is the Hungarian matching cost and the matched-slot loss.
+``state_distance`` is the Hungarian matching cost. The matched-slot LOSS may use another form of the
+point and centre terms (``DISTANCE_FORMS``, a train setting; the matching keeps the squared form):
+
+* "squared": the terms above (m²): gradients vanish as the error does (2·200·|Δc| at |Δc|).
+* "l1": Euclidean distances in metres instead of their squares: CD_1 = mean_i min_j |p_i − p'_j| +
+  mean_j min_i |p_i − p'_j| and |c − c'|; the gradient has the same size at any error.
+* "huber": ρ_δ of those distances, ρ_δ(r) = r² / (2δ) for r < δ, r − δ/2 beyond (δ ~ 1-2 cm):
+  l1 at cm errors and above, smooth (squared / (2δ)) at mm errors.
+
+The z term stays the mean squared difference in every form, and the loss may weigh the three terms
+otherwise than the matching (``loss_weights``).
 """
 from __future__ import annotations
 
@@ -31,11 +41,15 @@ from defcorn_agent.oricorn.state import ObjectState
 
 #: (α_p, α_c, α_z) of the paper (Appendix: 90, 200, 1).
 DIST_WEIGHTS = (90.0, 200.0, 1.0)
+#: Forms of the point and centre terms of the matched-slot loss (module docstring).
+DISTANCE_FORMS = ("squared", "l1", "huber")
+_NORM_EPS = 1e-12  # m²: distances below 1 µm count as 1 µm in the l1 / huber forms (finite gradients at 0)
 _NONFINITE_COST = 1e9  # what a NaN / inf cost counts as in the assignment
 
 
 class DistanceTerms(NamedTuple):
-    """Unweighted terms of ``state_distance`` (each with the leading axes of the states)."""
+    """Unweighted terms of ``state_distance`` (each with the leading axes of the states). In the "l1" /
+    "huber" forms (``distance_terms``' ``form``) the first two are the distances in metres, or their ρ_δ."""
 
     chamfer: jax.Array    # CD(p, p'), m²
     centre_sq: jax.Array  # |c − c'|², m²
@@ -49,15 +63,37 @@ class Assignment(NamedTuple):
     matched: jax.Array  # (..., N) bool
 
 
-def chamfer(p: jax.Array, q: jax.Array) -> jax.Array:
-    """CD between point sets (M, 3) and (M', 3): sum of the two directional mean squared nearest distances."""
+def huber(r: jax.Array, delta: float) -> jax.Array:
+    """ρ_δ(r) = r² / (2δ) for |r| < δ, |r| − δ/2 beyond (continuous, with a continuous gradient)."""
+    r = jnp.abs(r)
+    return jnp.where(r < delta, 0.5 * jnp.square(r) / delta, r - 0.5 * delta)
+
+
+def distance_penalty(d2: jax.Array, form: str = "squared", delta: float = 0.01) -> jax.Array:
+    """The penalty of squared distances d2 (m²) in a ``DISTANCE_FORMS`` form: d2, |d| or ρ_δ(|d|)."""
+    if form == "squared":
+        return d2
+    r = jnp.sqrt(jnp.maximum(d2, _NORM_EPS))
+    if form == "l1":
+        return r
+    if form == "huber":
+        return huber(r, delta)
+    raise ValueError(f"distance form must be one of {DISTANCE_FORMS}, got {form!r}")
+
+
+def chamfer(p: jax.Array, q: jax.Array, form: str = "squared", delta: float = 0.01) -> jax.Array:
+    """CD between point sets (M, 3) and (M', 3): sum of the two directional means of the nearest distances'
+    penalty (``distance_penalty``; "squared": the squared distances, m²)."""
     d2 = jnp.sum(jnp.square(p[:, None, :] - q[None, :, :]), axis=-1)
-    return jnp.mean(jnp.min(d2, axis=1)) + jnp.mean(jnp.min(d2, axis=0))
+    penalty = lambda x: distance_penalty(x, form, delta)  # noqa: E731  (monotone: min before it)
+    return jnp.mean(penalty(jnp.min(d2, axis=1))) + jnp.mean(penalty(jnp.min(d2, axis=0)))
 
 
-def distance_terms(a: ObjectState, b: ObjectState) -> DistanceTerms:
-    """The three terms between two single states (no batch axes)."""
-    return DistanceTerms(chamfer(a.p, b.p), jnp.sum(jnp.square(a.c - b.c)), jnp.mean(jnp.square(a.z - b.z)))
+def distance_terms(a: ObjectState, b: ObjectState, form: str = "squared", delta: float = 0.01) -> DistanceTerms:
+    """The three terms between two single states (no batch axes); ``form`` / ``delta``: of the point and
+    centre terms (module docstring), the z term is always the mean squared difference."""
+    return DistanceTerms(chamfer(a.p, b.p, form, delta), distance_penalty(jnp.sum(jnp.square(a.c - b.c)), form, delta),
+                         jnp.mean(jnp.square(a.z - b.z)))
 
 
 def weighted_distance(terms: DistanceTerms, weights=DIST_WEIGHTS) -> jax.Array:
@@ -114,23 +150,30 @@ def confidence_targets(cost: jax.Array, target_mask: jax.Array, matched: jax.Arr
 
 
 def set_loss(pred: ObjectState, conf_logits: jax.Array, target: ObjectState, target_mask: jax.Array,
-             weights=DIST_WEIGHTS, confidence_target: str = "matched", quality_tau: float = 1.0
+             weights=DIST_WEIGHTS, confidence_target: str = "matched", quality_tau: float = 1.0,
+             distance_form: str = "squared", huber_delta: float = 0.01, loss_weights=None
              ) -> tuple[jax.Array, dict]:
     """The paper's matched set loss for one scene, divided by the number of true objects K.
 
     pred (N, ...) and conf_logits (N,); target (G, ...) with target_mask (G,). Loss =
-    (Σ_matched dist + Σ_slots BCE(conf, q)) / max(K, 1), q from ``confidence_targets``. Metrics
-    over matched slots: ``chamfer`` (CD, m²), ``centre_error`` (|c − c'|, m); ``conf_accuracy``
-    over all slots ((logit > 0) == (q > 0.5)), ``num_matched``, and the two loss parts.
+    (Σ_matched dist_loss + Σ_slots BCE(conf, q)) / max(K, 1), q from ``confidence_targets``. The
+    matching (and q) use ``state_distance`` with ``weights``; dist_loss uses ``distance_form`` /
+    ``huber_delta`` (module docstring) and ``loss_weights`` (None: ``weights``), which by default
+    make it that same distance. Metrics over matched slots: ``chamfer`` (squared CD, m², in any
+    form), ``centre_error`` (|c − c'|, m); ``conf_accuracy`` over all slots ((logit > 0) ==
+    (q > 0.5)), ``num_matched``, and the two loss parts.
     """
+    loss_weights = weights if loss_weights is None else tuple(loss_weights)
     cost = matching_cost(jax.lax.stop_gradient(pred), target, weights)
     match = hungarian(cost, target_mask)
     paired = jax.tree_util.tree_map(lambda x: x[match.target], target)
     terms = jax.vmap(distance_terms)(pred, paired)
+    loss_terms = terms if distance_form == "squared" else jax.vmap(
+        lambda a, b: distance_terms(a, b, distance_form, huber_delta))(pred, paired)
     matched = match.matched.astype(jnp.float32)
     conf_target = confidence_targets(cost, target_mask, match.matched, confidence_target, quality_tau)
     num_objects = jnp.maximum(jnp.sum(target_mask.astype(jnp.float32)), 1.0)
-    dist_loss = jnp.sum(weighted_distance(terms, weights) * matched) / num_objects
+    dist_loss = jnp.sum(weighted_distance(loss_terms, loss_weights) * matched) / num_objects
     conf_loss = jnp.sum(optax.sigmoid_binary_cross_entropy(conf_logits, conf_target)) / num_objects
     num_matched = jnp.sum(matched)
     over_matched = lambda v: jnp.sum(jax.lax.stop_gradient(v) * matched) / jnp.maximum(num_matched, 1.0)  # noqa: E731
@@ -201,7 +244,8 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
                         num_timesteps: int, recurrent_h: int = 4, num_slots: int = 16, min_views: int = 2,
                         max_shift: int = 2, seg_weight: float = 1.0, weights=DIST_WEIGHTS,
                         cameras_fn: Callable = _camera_tuple, confidence_target: str = "matched",
-                        quality_tau: float = 1.0) -> Callable:
+                        quality_tau: float = 1.0, distance_form: str = "squared", huber_delta: float = 0.01,
+                        loss_weights=None) -> Callable:
     """The DEF training loss ``loss(params, batch, key) -> (loss, metrics)`` (pure; jit it).
 
     Model functions (one scene, configs bound; the loss vmaps them over the batch):
@@ -217,7 +261,8 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
     random slots, the other slots holding q_sample(0, T − 1) (terminal noise); pick
     ``recurrent_h`` distinct timesteps, descending; round 1 denoises q_sample(x⁰, t₁), round k > 1
     denoises q_sample(x̂⁰ of round k − 1, t_k) with a stop_gradient between rounds; each round's
-    x̂⁰ gets ``set_loss`` (with ``confidence_target`` and ``quality_tau``), summed over rounds. Plus ``seg_weight`` × the pixel BCE of segment_fn
+    x̂⁰ gets ``set_loss`` (with ``confidence_target``, ``quality_tau``, ``distance_form``, ``huber_delta``
+    and ``loss_weights``), summed over rounds. Plus ``seg_weight`` × the pixel BCE of segment_fn
     against masks > 0 on kept views and pixels. Metrics (batch means): ``loss``, ``set_loss``
     (summed over rounds), ``seg_loss``, and the ``set_loss`` metrics as (h,) arrays, one per round.
     """
@@ -225,6 +270,10 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
         raise ValueError(f"need 1 <= recurrent_h <= num_timesteps, got {recurrent_h}, {num_timesteps}")
     if confidence_target not in CONFIDENCE_TARGETS:
         raise ValueError(f"confidence target must be one of {CONFIDENCE_TARGETS}, got {confidence_target!r}")
+    if distance_form not in DISTANCE_FORMS:
+        raise ValueError(f"distance form must be one of {DISTANCE_FORMS}, got {distance_form!r}")
+    if not huber_delta > 0:
+        raise ValueError(f"huber_delta must be positive, got {huber_delta}")
 
     def scene_loss(params, scene: dict, key: jax.Array):
         k_aug, k_slots, k_pad, k_t, k_rounds = jax.random.split(key, 5)
@@ -243,7 +292,8 @@ def make_estimator_loss(denoise_fn: Callable, features_fn: Callable, segment_fn:
             t, k = inputs
             x0_hat, conf = denoise_fn(params, features, cameras, q_sample_fn(k, x0_in, t, cameras), t)
             return jax.lax.stop_gradient(x0_hat), set_loss(x0_hat, conf, target, scene["target_mask"], weights,
-                                                             confidence_target, quality_tau)
+                                                             confidence_target, quality_tau, distance_form,
+                                                             huber_delta, loss_weights)
 
         round_keys = jax.random.split(k_rounds, recurrent_h)
         _, (round_losses, round_metrics) = jax.lax.scan(one_round, x0, (timesteps, round_keys))

@@ -7,7 +7,7 @@ Per object with voxel centres V (Q, 3) of edge ``voxel``:
   the centroids of at most 8 convex parts, padded by repetition);
 - z: f_enc of ``num_points`` points drawn uniformly on the faces of the surface voxels (those with an
   empty 6-neighbour), centred at c, as the training targets encode a true surface cloud;
-- confidence: the object's share of the largest object's voxel count, in (0, 1].
+- confidence: 1 - exp(-volume / ``CONFIDENCE_VOLUME``), in [0, 1): phantoms and fragments are small.
 
 ``seed_states`` pads to a fixed slot count and encodes all slots in one jitted call, so any scene of
 at most ``slots`` objects compiles once.
@@ -26,6 +26,7 @@ from defcorn_agent.oricorn.model import encode_batch
 from defcorn_agent.oricorn.state import ObjectState
 
 REP_CLUSTERS = 8
+CONFIDENCE_VOLUME = 5e-5  # m³ (50 cm³): an object of this hull volume has confidence 1 - 1/e
 _KMEANS_ITERS = 8
 
 
@@ -92,9 +93,8 @@ def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel:
         clouds[:] = rng.normal(size=(1, num_points, 3)) * 0.02
     states = _encode(params, config, jnp.asarray(clouds), jnp.asarray(centroids), jnp.asarray(reps))
     mask = np.arange(slots) < count
-    sizes = np.array([len(o.points) for o in objects] + [0] * (slots - count), np.float32)
-    confidence = sizes / max(sizes.max(initial=0.0), 1.0)
-    return states, mask, confidence
+    volume = np.array([len(o.points) for o in objects] + [0] * (slots - count), np.float32) * voxel ** 3
+    return states, mask, -np.expm1(-volume / CONFIDENCE_VOLUME)
 
 
-__all__ = ["REP_CLUSTERS", "kmeans_centres", "seed_states", "surface_samples"]
+__all__ = ["CONFIDENCE_VOLUME", "REP_CLUSTERS", "kmeans_centres", "seed_states", "surface_samples"]

@@ -23,7 +23,7 @@ from defcorn_agent.checkpoint import (CheckpointError, export_params, init_recor
 from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
-from defcorn_agent.estimator.losses import create_train_state, make_train_step
+from defcorn_agent.estimator.losses import DISTANCE_FORMS, create_train_state, make_train_step
 from defcorn_agent.parallel import DataParallel, to_host
 from defcorn_agent.throughput import StepClock
 
@@ -38,6 +38,20 @@ class EstimatorTrainConfig:
     recurrent_h: int = 4
     learning_rate: float = 4e-4
     checkpoint_minutes: float = 5.0
+    # the matched-slot loss (``losses`` module docstring; the Hungarian matching keeps the squared distance):
+    distance_form: str = "squared"   # of the point and centre terms: "squared" (m²), "l1" (m) or "huber"
+    huber_delta: float = 0.01        # metres: δ of the "huber" form
+    loss_weights: tuple[float, float, float] | None = None  # (α_p, α_c, α_z) of the loss; None: the matching's
+
+    def __post_init__(self):
+        if self.distance_form not in DISTANCE_FORMS:
+            raise ValueError(f"distance_form must be one of {DISTANCE_FORMS}, got {self.distance_form!r}")
+        if not self.huber_delta > 0:
+            raise ValueError(f"huber_delta must be positive, got {self.huber_delta}")
+        if self.loss_weights is not None:  # a tuple (hashable: build_train_step caches on it), also from JSON lists
+            if len(self.loss_weights) != 3:
+                raise ValueError(f"loss_weights must be (α_p, α_c, α_z), got {self.loss_weights}")
+            object.__setattr__(self, "loss_weights", tuple(float(w) for w in self.loss_weights))
 
 
 @functools.lru_cache(maxsize=8)
@@ -61,7 +75,8 @@ def build_train_step(config: EstimatorConfig, train: EstimatorTrainConfig):
         lambda p, f: model.segment(p, f, config),
         lambda k, s, t, c: diffusion.q_sample_state(k, s, t, c, config),
         config.train_timesteps, rounds, num_slots=config.num_slots, cameras_fn=model.make_cameras,
-        confidence_target=config.confidence_target, quality_tau=config.quality_tau)
+        confidence_target=config.confidence_target, quality_tau=config.quality_tau,
+        distance_form=train.distance_form, huber_delta=train.huber_delta, loss_weights=train.loss_weights)
     return jax.jit(step)
 
 

@@ -1,8 +1,8 @@
 """The planning benchmarks: ``defcorn-eval motion`` (MotionPlan-v0) and ``defcorn-eval grasp`` (Grasp-v0).
 
 Per scene the planner sees oriCORN states from oracle perception (f_enc of the true surface clouds,
-H = 1) and, given estimator weights, from DEF (top-H of B diffusion sample sets by mean
-confidence); static boxes come from the observation. Motion: RRT-Connect + shortcutting with the
+H = 1) and, with ``--perception``, states estimated from the observation's images (``perception``:
+the agent's settings, the visual hull by default); static boxes come from the observation. Motion: RRT-Connect + shortcutting with the
 latent checker, scored by the env on the true geometry at 200 nodes (success, nodes in collision,
 max penetration); the DEF-oriON checker (f_occ surface points) plans on the first
 ``--orion-scenes`` scenes with oracle states, for the time comparison. Grasp: the antipodal grasp
@@ -65,24 +65,28 @@ def oracle_fn(params, config: OricornConfig) -> StatesFn:
     return states_fn
 
 
-def estimator_fn(weights: str | Path, hypotheses: int = 2, samples: int = 32, seed: int = 0) -> StatesFn:
-    """DEF's estimate from the observation's images: the top-``hypotheses`` of ``samples`` sample sets."""
-    from defcorn_agent.estimator.diffusion import estimate
-    from defcorn_agent.estimator.train import load_estimator
+def perception_fn(perception) -> StatesFn:
+    """Estimated states from the observation alone (images, cameras, furniture boxes) by a
+    ``perception.Perception`` (the hull by default, DEF with its method "def"). A scene in which it sees
+    nothing gives no object."""
+    from defcorn_agent.perception import NothingSeenError
 
-    params, config, _ = load_estimator(weights)
     calls = [0]
 
     def states_fn(obs: dict, info: dict) -> SceneStates:
-        start = time.perf_counter()
         calls[0] += 1
-        result = jax.block_until_ready(estimate(params, obs["images"], obs["intrinsics"], obs["extrinsics"],
-                                                config=config, key=jax.random.PRNGKey(seed + calls[0]),
-                                                num_samples=samples))
-        best = result.ranked(hypotheses)
-        return SceneStates(best.states, state_radius(best.states), np.asarray(best.keep), time.perf_counter() - start)
+        start = time.perf_counter()
+        try:
+            hyp = perception(obs["images"], obs["intrinsics"], obs["extrinsics"], obs[OBS_BOXES],
+                             key=jax.random.PRNGKey(perception.config.seed + calls[0]))
+        except NothingSeenError:  # one masked placeholder slot
+            cfg = perception.oricorn_config
+            empty = ObjectState(z=np.zeros((1, 1, 8, cfg.z_channels), np.float32), c=np.zeros((1, 1, 3), np.float32),
+                                p=np.zeros((1, 1, cfg.num_rep_points, 3), np.float32))
+            return SceneStates(empty, np.zeros((1, 1), np.float32), np.zeros((1, 1), bool),
+                               time.perf_counter() - start)
+        return SceneStates(hyp.states, hyp.radius, hyp.mask, hyp.seconds)
 
-    states_fn.image_size = config.image_size
     return states_fn
 
 
@@ -270,18 +274,21 @@ def add_arguments(parser: argparse.ArgumentParser, task: str) -> None:
         raise ValueError(f"task must be 'motion' or 'grasp', got {task!r}")
     parser.set_defaults(planning_task=task)
     parser.add_argument("--weights", type=Path, default=None, help="oriCORN weights (default: the shipped ones)")
-    parser.add_argument("--estimator", type=Path, default=None, help="estimator weights: also plan on DEF's estimates")
+    parser.add_argument("--perception", choices=("hull", "def", "hull+def"), default=None,
+                        help="also plan on states estimated from the images this way (default: oracle states only)")
+    parser.add_argument("--estimator", type=Path, default=None, help="DEF weights for --perception def / hull+def")
     parser.add_argument("--scenes", type=int, default=200)
     parser.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this runs out")
     parser.add_argument("--seed", type=int, default=0, help="first scene seed")
-    parser.add_argument("--hypotheses", type=int, default=2, help="H: top sample sets the plan must be free in")
-    parser.add_argument("--samples", type=int, default=32, help="B: diffusion sample sets")
+    parser.add_argument("--hypotheses", type=int, default=None,
+                        help="H: top sample sets the plan must be free in (default: the agent's)")
+    parser.add_argument("--samples", type=int, default=None, help="B: sample sets (default: the agent's)")
     parser.add_argument("--threshold", type=float, default=-1.0,
                         help="collision logit threshold (< 0: more cautious; -1 did best with the shipped weights)")
     parser.add_argument("--resolution", type=float, default=MotionConfig.resolution, help="edge check step (rad)")
     parser.add_argument("--max-seconds", type=float, default=MotionConfig.max_seconds, help="planning budget per plan")
     parser.add_argument("--size", type=int, nargs=2, default=(64, 112), metavar=("H", "W"),
-                        help="camera image size (the estimator's, when one is given)")
+                        help="camera image size")
     if task == "motion":
         parser.add_argument("--orion-scenes", type=int, default=5, help="scenes also planned with DEF-oriON (slow)")
         parser.add_argument("--solid-margin", type=float, default=SOLID_MARGIN,
@@ -300,9 +307,21 @@ def run(args: argparse.Namespace) -> dict:
     """``defcorn-eval motion`` / ``defcorn-eval grasp``: the benchmark numbers as a dict."""
     from defcorn_agent.oricorn.weights import load_weights
 
-    params, config, _ = load_weights(args.weights)
-    estimate = estimator_fn(args.estimator, args.hypotheses, args.samples, args.seed) if args.estimator else None
-    size = tuple(estimate.image_size) if estimate is not None else tuple(args.size)
+    params, config, meta = load_weights(args.weights)
+    estimate = None
+    if args.perception is not None:
+        from defcorn_agent.agent import AgentConfig
+        from defcorn_agent.perception import Perception
+
+        perception = replace(AgentConfig().perception, method=args.perception, seed=args.seed)
+        if args.samples is not None:
+            perception = replace(perception, num_samples=args.samples, hypotheses=min(perception.hypotheses,
+                                                                                      args.samples))
+        if args.hypotheses is not None:
+            perception = replace(perception, hypotheses=args.hypotheses)
+        estimate = perception_fn(Perception(params, config, perception, args.estimator,
+                                            oricorn_encoder_sha256=meta["encoder_sha256"]))
+    size = tuple(args.size)
     motion = replace(MotionConfig(), resolution=args.resolution, max_seconds=args.max_seconds, seed=args.seed)
     common = dict(scenes=args.scenes, seed=args.seed, estimate=estimate, motion=motion, threshold=args.threshold,
                   image_size=size, progress=not args.no_progress, minutes=args.minutes)
