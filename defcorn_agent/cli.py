@@ -207,6 +207,8 @@ def _train_oricorn(args) -> dict:
 
 
 def _estimation_eval_parser(sub) -> None:
+    from defcorn_agent.perception import PerceptionConfig
+
     p = sub.add_parser("estimation", help="AP at 3D IoU 0.25/0.5, centre errors and Chamfer of perception on "
                                           "held-out scenes")
     p.add_argument("--method", choices=("hull", "def", "hull+def"), default="hull",
@@ -220,13 +222,18 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--oricorn-weights", type=Path, default=None, help="default: the shipped ones")
     p.add_argument("--data", type=Path, required=True, help="a defcorn-datagen scenes folder (--split test)")
     p.add_argument("--samples", type=int, default=None, help="B sample sets per scene (default: def 32, hull 1)")
-    p.add_argument("--voxel", type=float, default=0.01, help="hull methods: voxel edge (m)")
+    p.add_argument("--voxel", type=float, default=PerceptionConfig.voxel, help="hull methods: voxel edge (m)")
+    p.add_argument("--shrink", type=float, default=PerceptionConfig.hull_shrink,
+                   help="hull methods: draw the encoded surface this far (m) inside the hull's")
+    p.add_argument("--min-volume", type=float, default=PerceptionConfig.min_volume,
+                   help="hull methods: the least volume (m³) of an object")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--refine-steps", type=int, default=0, help="Adam steps of mask refinement (paper: ~100; 0: off)")
     p.add_argument("--refine-stride", type=int, default=2, help="render masks on every stride-th pixel")
     p.add_argument("--refine-sets", type=int, default=None, help="def: refine only the most confident sets (default: all)")
     p.add_argument("--threshold", type=float, default=None, help="def: confidence threshold epsilon (default: the config's)")
     p.add_argument("--minutes", type=float, default=None, help="stop after the scene in which this budget runs out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
@@ -239,7 +246,8 @@ def _eval_estimation(args) -> dict:
         raise SystemExit("defcorn-eval estimation: --true-masks is for the hull methods (--method hull / hull+def)")
     oricorn_params, oricorn_config, oricorn_meta = load_weights(args.oricorn_weights)
     if args.oracle:
-        return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes)
+        return evaluate_targets(oricorn_params, oricorn_config, args.data, args.max_scenes, minutes=args.minutes,
+                                progress=not args.no_progress)
     if args.method == "def":
         from defcorn_agent.perception import SHIPPED_ESTIMATOR
 
@@ -248,16 +256,18 @@ def _eval_estimation(args) -> dict:
                                   args.refine_stride, args.refine_sets)
                      if args.refine_steps else None)
         return evaluate_estimator(params, config, oricorn_params, oricorn_config, args.data, args.samples or 32,
-                                  args.max_scenes, refine_fn, minutes=args.minutes, threshold=args.threshold)
+                                  args.max_scenes, refine_fn, minutes=args.minutes, threshold=args.threshold,
+                                  progress=not args.no_progress)
     from defcorn_agent.perception import Perception, PerceptionConfig
 
     samples = args.samples or 1
     config = PerceptionConfig(method=args.method, num_samples=samples, hypotheses=min(2, samples),
-                              refine_steps=args.refine_steps, refine_stride=args.refine_stride, voxel=args.voxel)
+                              refine_steps=args.refine_steps, refine_stride=args.refine_stride, voxel=args.voxel,
+                              hull_shrink=args.shrink, min_volume=args.min_volume)
     perception = Perception(oricorn_params, oricorn_config, config, args.weights,
                             False if args.true_masks else args.segmenter, oricorn_meta["encoder_sha256"])
     return evaluate_perception(perception, oricorn_params, oricorn_config, args.data, args.max_scenes,
-                               true_masks=args.true_masks, minutes=args.minutes)
+                               true_masks=args.true_masks, minutes=args.minutes, progress=not args.no_progress)
 
 
 def _eval_oricorn(args) -> dict:

@@ -90,7 +90,9 @@ class PerceptionConfig:
     refine_steps Adam steps of silhouette matching (0: none) on every refine_stride-th pixel; refine_sets
     refines only the first that many sets (DEF: the most confident; None: all). threshold: DEF's slot
     confidence to keep it (None: the estimator's epsilon). The hull: voxel edge (m), the foreground
-    probability a voxel must exceed in every view that sees it, min_views, the least volume (m³) of an object;
+    probability a voxel must exceed in every view that sees it, min_views, the least volume (m³) of an object,
+    hull_shrink (m) how far inside the hull's surface the clouds f_enc encodes are drawn, hull_centre_offset
+    (m, world) what is subtracted from each hull centre (``benchmarks/hull_centre_offset.py`` measures it);
     perturbed sets move each seed by N(0, seed_shift) m and turn it by N(0, seed_turn) rad about z.
     hull+def: def_first_step, the DDIM step the seeds are noised to. image_size (H, W): the masks' size.
     """
@@ -106,7 +108,9 @@ class PerceptionConfig:
     voxel: float = 0.01
     hull_threshold: float = 0.5
     min_views: int = 2
-    min_volume: float = 8e-6
+    min_volume: float = 2e-5
+    hull_shrink: float = 0.0075
+    hull_centre_offset: tuple[float, float, float] = (0.0, 0.0, 0.011)
     seed_shift: float = 0.01
     seed_turn: float = 0.3
     def_first_step: int = 2
@@ -292,8 +296,9 @@ class Perception:
         if not objects:
             raise NothingSeenError(f"the visual hull holds no object of >= {cfg.min_volume * 1e6:g} cm³: the views' "
                                    "foreground does not meet above the furniture")
-        seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel, self.slots,
-                                     seed=cfg.seed)
+        seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel,
+                                              self.slots, seed=cfg.seed, shrink=cfg.hull_shrink,
+                                              centre_offset=cfg.hull_centre_offset)
         set_key, def_key = jax.random.split(key)
         sets = perturbed_sets(set_key, seeds, cfg.num_samples, cfg.seed_shift, cfg.seed_turn)
         if cfg.method == "hull+def":

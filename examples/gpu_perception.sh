@@ -17,12 +17,12 @@ minutes=${BENCH_MINUTES:-12}
 limit=$(python -c "print(int(60 * $minutes + 300))")
 
 log "1 TEST scenes and the estimation table"
-data=runs/scenes_test128
+data=runs/scenes_test_final
 [ -f "$data/manifest.json" ] || python -m defcorn_env.datagen.cli scenes --out "$data" --shards 2 --shard-size 64 \
-  --split test --seed 7000 --workers 14 --no-progress > "$logs/scenes_test128.log" 2>&1
+  --split test --seed 9000 --workers 14 --no-progress > "$logs/scenes_test128.log" 2>&1
 estimation() {  # name, options...
   local name=$1; shift
-  "${eval_cli[@]}" estimation --data "$data" --max-scenes "${GPU_SCENES:-128}" --out "$logs/$name.json" \
+  "${eval_cli[@]}" estimation --data "$data" --max-scenes "${GPU_SCENES:-128}" --no-progress --out "$logs/$name.json" \
     --table "$logs/$name.md" "$@" > "$logs/$name.log" 2>&1
 }
 estimation estimation_hull --method hull

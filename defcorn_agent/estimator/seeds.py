@@ -2,11 +2,13 @@
 
 Per object with voxel centres V (Q, 3) of edge ``voxel``:
 
-- c: the mean of V;
+- c: the mean of V, less ``centre_offset`` (the hull's mean offset from the true centroids, measured on
+  TRAIN scenes; the surface cloud stays where the hull puts it, only the reference point moves);
 - p: the M representative points, ``REP_CLUSTERS`` k-means centres of V repeated to M (the true p are
   the centroids of at most 8 convex parts, padded by repetition);
 - z: f_enc of ``num_points`` points drawn uniformly on the faces of the surface voxels (those with an
-  empty 6-neighbour), centred at c, as the training targets encode a true surface cloud;
+  empty 6-neighbour), moved ``shrink`` metres inwards (a visual hull is larger than its object), centred
+  at c, as the training targets encode a true surface cloud;
 - confidence: 1 - exp(-volume / ``CONFIDENCE_VOLUME``), in [0, 1): phantoms and fragments are small.
 
 ``seed_states`` pads to a fixed slot count and encodes all slots in one jitted call, so any scene of
@@ -46,8 +48,10 @@ def kmeans_centres(points: np.ndarray, k: int, iters: int = _KMEANS_ITERS) -> np
     return centres.astype(np.float32)
 
 
-def surface_samples(obj: HullObject, voxel: float, count: int, rng: np.random.Generator) -> np.ndarray:
-    """(count, 3) points drawn uniformly on the exposed faces of the object's voxels."""
+def surface_samples(obj: HullObject, voxel: float, count: int, rng: np.random.Generator, shrink: float = 0.0
+                    ) -> np.ndarray:
+    """(count, 3) points drawn uniformly on the exposed faces of the object's voxels, each moved ``shrink``
+    metres (at most one voxel) inwards along its face's normal."""
     lo = obj.index.min(0) - 1
     local = obj.index - lo
     volume = np.zeros(tuple(local.max(0) + 2), bool)
@@ -59,7 +63,8 @@ def surface_samples(obj: HullObject, voxel: float, count: int, rng: np.random.Ge
         return obj.points[rng.integers(len(obj.points), size=count)]
     pick = rng.integers(len(voxels), size=count)
     offset = rng.uniform(-0.5, 0.5, (count, 3))
-    offset[np.arange(count), faces[pick] % 3] = 0.5 * steps[faces[pick]].sum(axis=1)
+    inset = 0.5 - min(shrink / voxel, 1.0)
+    offset[np.arange(count), faces[pick] % 3] = inset * steps[faces[pick]].sum(axis=1)
     return (obj.points[voxels[pick]] + voxel * offset).astype(np.float32)
 
 
@@ -69,7 +74,8 @@ def _encode(params, config: OricornConfig, points, centroids, rep_points):
 
 
 def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel: float, slots: int,
-                num_points: int = 512, seed: int = 0) -> tuple[ObjectState, np.ndarray, np.ndarray]:
+                num_points: int = 512, seed: int = 0, shrink: float = 0.0, centre_offset=(0.0, 0.0, 0.0)
+                ) -> tuple[ObjectState, np.ndarray, np.ndarray]:
     """States with leading (slots,) of the hull's objects (module docstring), the first ``slots`` of them
     (``hull_objects`` orders them largest first); slot mask (slots,) bool and confidences (slots,).
 
@@ -82,10 +88,10 @@ def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel:
     centroids = np.zeros((slots, 3), np.float32)
     reps = np.zeros((slots, m, 3), np.float32)
     for k, obj in enumerate(objects):
-        centroids[k] = obj.points.mean(0)
+        centroids[k] = obj.points.mean(0) - np.asarray(centre_offset, np.float32)
         centres = kmeans_centres(obj.points, REP_CLUSTERS)
         reps[k] = np.resize(centres, (m, 3))
-        clouds[k] = surface_samples(obj, voxel, num_points, rng)
+        clouds[k] = surface_samples(obj, voxel, num_points, rng, shrink)
     count = len(objects)
     if count and count < slots:
         clouds[count:], centroids[count:], reps[count:] = clouds[count - 1], centroids[count - 1], reps[count - 1]
