@@ -10,7 +10,8 @@
    > ``threshold`` at its pixel. ``visual_hull`` carves coarse to fine.
 3. ``hull_objects`` (host): 26-connected components of the occupied voxels; a component is split
    where a view separates it into connected foreground blobs (``blobs``, optionally cut along
-   predicted instance boundaries); phantoms are dropped: a component whose pixels, in every view
+   predicted instance boundaries), and a piece that rests on no support joins the piece it touches;
+   phantoms are dropped: a component whose pixels, in every view
    that sees it, are covered by the other components' pixels explains no foreground of its own
    (the ghosts of a visual hull lie where the silhouette cones of different objects cross).
 
@@ -267,6 +268,7 @@ def hull_objects(hull: Hull, view_blobs: np.ndarray | None = None,
                 hidden = on & (owner[np.clip(pix, 0, None)] != k)
                 split += _split(grid, index, part, lab, hidden, min_voxels)
             parts = split
+        parts = _merge_floating(grid, index, parts)
     parts = _drop_phantoms(parts, pixel, hull.image_size, phantom_cover)
     parts.sort(key=len, reverse=True)
     return [HullObject(grid.centres(index[p]), index[p]) for p in parts]
@@ -337,6 +339,33 @@ def _split(grid: VoxelGrid, index: np.ndarray, part: np.ndarray, labels: np.ndar
         owner = volume[tuple(nearest[(slice(None), *index[rest].T)])]
         pieces = [np.concatenate([p, rest[owner == k + 1]]) for k, p in enumerate(pieces)]
     return [q for piece in pieces for q in _connected(grid, index, [piece], min_voxels)]
+
+
+def _merge_floating(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
+    """Pieces that rest on no support surface (none of their voxels lies on the grid's lowest admissible
+    layer there) join the piece they touch most: objects stand on the furniture, so a floating piece that
+    touches another is a part of it (a bottle's neck cut from its body along a predicted boundary)."""
+    below = np.pad(grid.admissible, ((0, 0), (0, 0), (1, 0)))[:, :, :-1]     # admissible[i, j, k - 1]
+    parts = list(parts)
+    changed = True
+    while changed and len(parts) > 1:
+        changed = False
+        labels = np.zeros(grid.shape, np.int32)
+        for k, part in enumerate(parts):
+            labels[tuple(index[part].T)] = k + 1
+        for k, part in enumerate(parts):
+            if not np.all(below[tuple(index[part].T)]):
+                continue                                                      # it rests on a support
+            shell = ndimage.binary_dilation(labels == k + 1, structure=np.ones((3, 3, 3)))
+            touching = labels[shell & (labels > 0) & (labels != k + 1)]
+            if not len(touching):
+                continue
+            into = int(np.bincount(touching).argmax()) - 1
+            parts[into] = np.concatenate([parts[into], part])
+            del parts[k]
+            changed = True
+            break
+    return parts
 
 
 def _connected(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray], min_voxels: int) -> list[np.ndarray]:
