@@ -17,8 +17,8 @@ import pytest
 
 from defcorn_agent.estimator.data import training_batch
 from defcorn_agent.estimator.losses import (
-    augment_views, confidence_targets, create_train_state, hungarian, make_estimator_loss, make_train_step,
-    matching_cost, set_loss,
+    DISTANCE_FORMS, augment_views, confidence_targets, create_train_state, distance_penalty, distance_terms, huber,
+    hungarian, make_estimator_loss, make_train_step, matching_cost, set_loss,
 )
 from defcorn_agent.oricorn import ObjectState, small_config
 from defcorn_agent.oricorn.model import Oricorn
@@ -287,3 +287,96 @@ def test_recurrent_rounds_feed_back_with_stop_gradient(batch):
     grads, metrics = jax.jit(jax.grad(loss, has_aux=True))(dict(theta=theta), batch, jax.random.PRNGKey(0))
     np.testing.assert_allclose(metrics["centre_error"], 0.01 * np.arange(1, 5), rtol=1e-4)
     np.testing.assert_allclose(grads["theta"], 400 * (1 + 2 + 3 + 4) * theta, rtol=1e-3, atol=1e-6)
+
+
+# ------------------------------------------------------------------------ loss distance forms
+def offset_pair(offset, dz: float = 0.0):
+    """A random state and a copy moved rigidly by ``offset`` (far below the point spacing) and dz."""
+    states = random_states(np.random.default_rng(7), 1)
+    offset = jnp.asarray(offset, jnp.float32)
+    moved = ObjectState(z=states.z + dz, c=states.c + offset, p=states.p + offset)
+    return jax.tree_util.tree_map(lambda x: x[0], states), jax.tree_util.tree_map(lambda x: x[0], moved)
+
+
+def test_huber_is_squared_over_two_delta_when_small_and_l1_when_large():
+    delta = 0.01
+    small, large = jnp.array([1e-4, 5e-4, 1e-3]), jnp.array([0.2, 0.5, 1.0])
+    np.testing.assert_allclose(huber(small, delta), small ** 2 / (2 * delta), rtol=1e-6)
+    np.testing.assert_allclose(huber(large, delta), large - delta / 2, rtol=1e-6)
+    np.testing.assert_allclose(huber(large, delta) / large, 1.0, atol=0.03)   # ~|x| for large errors
+    assert float(huber(jnp.float32(delta), delta)) == pytest.approx(delta / 2)  # continuous at δ
+    slope = jax.vmap(jax.grad(lambda r: huber(r, delta)))(jnp.array([delta - 1e-6, delta + 1e-6, -0.3]))
+    np.testing.assert_allclose(slope, [1.0, 1.0, -1.0], atol=1e-3)
+    np.testing.assert_allclose(distance_penalty(jnp.square(large), "huber", delta), large - delta / 2, rtol=1e-5)
+    with pytest.raises(ValueError, match="distance form"):
+        distance_penalty(large, "cube")
+
+
+@pytest.mark.parametrize("norm", [0.004, 0.05])
+def test_distance_terms_of_each_form_on_a_rigid_offset(norm):
+    """A rigid offset o: squared CD = 2|o|², centre |o|²; l1 CD = 2|o|, centre |o|; huber ρ_δ(|o|) per term."""
+    direction = np.array([0.6, -0.8, 0.0])
+    a, b = offset_pair(norm * direction, dz=0.1)
+    if norm > 0.01:  # 5 cm is not far below the spacing of random points: move each point alone
+        a = a.replace(p=a.p[:1])
+        b = b.replace(p=b.p[:1])
+    squared, l1, hub = (distance_terms(a, b, form, 0.01) for form in ("squared", "l1", "huber"))
+    np.testing.assert_allclose([squared.chamfer, squared.centre_sq], [2 * norm ** 2, norm ** 2], rtol=1e-4)
+    np.testing.assert_allclose([l1.chamfer, l1.centre_sq], [2 * norm, norm], rtol=1e-4)
+    rho = float(huber(jnp.float32(norm), 0.01))
+    np.testing.assert_allclose([hub.chamfer, hub.centre_sq], [2 * rho, rho], rtol=1e-4)
+    for terms in (squared, l1, hub):  # the z term is the mean squared difference in every form
+        assert float(terms.z_sq) == pytest.approx(0.01, rel=1e-4)
+    assert jnp.array_equal(distance_terms(a, b).chamfer, squared.chamfer)  # the default stays the squared form
+
+
+def test_set_loss_forms_values_weights_and_finite_gradients():
+    rng = np.random.default_rng(8)
+    target, mask = random_states(rng, 2), jnp.array([True, True])
+    offset = jnp.array([0.001, 0.0, 0.0])  # 1 mm on slot 0's centre only: matching stays the identity
+    pred = jax.tree_util.tree_map(lambda t, r: r.at[:2].set(t), target, random_states(rng, 3))
+    pred = pred.replace(c=pred.c.at[0].add(offset))
+    conf = jnp.array([9.0, 9.0, -9.0])
+    centre_only = (0.0, 1.0, 0.0)
+    losses = {}
+    for form in DISTANCE_FORMS:
+        fn = jax.jit(lambda p, c, f=form: set_loss(p, c, target, mask, distance_form=f, huber_delta=0.01,
+                                                   loss_weights=centre_only))
+        loss, metrics = fn(pred, conf)
+        losses[form] = float(metrics["dist_loss"])
+        assert float(metrics["chamfer"]) == pytest.approx(0.0, abs=1e-9)       # metrics stay squared
+        assert float(metrics["centre_error"]) == pytest.approx(0.0005, rel=1e-3)  # (1 mm + 0) / 2 slots
+        grads = jax.grad(lambda p, c: fn(p, c)[0], argnums=(0, 1))(pred, conf)    # slot 1 sits at distance 0
+        assert all(bool(jnp.isfinite(g).all()) for g in jax.tree_util.tree_leaves(grads)), form
+    np.testing.assert_allclose(losses["squared"], 1e-6 / 2, rtol=1e-3)           # |Δc|² / K
+    np.testing.assert_allclose(losses["l1"], (1e-3 + 1e-6) / 2, rtol=1e-4)       # |Δc| / K (a 0 counts as 1 µm)
+    np.testing.assert_allclose(losses["huber"], losses["squared"] / (2 * 0.01), rtol=1e-3)  # small error
+    # default loss_weights are the matching's weights: the loss is the state distance
+    _, metrics = set_loss(pred, conf, target, mask)
+    assert float(metrics["dist_loss"]) == pytest.approx(200 * 1e-6 / 2, rel=1e-3)
+
+
+def test_loss_gradient_at_cm_errors_is_larger_than_the_squared_forms():
+    """The issue's point: at a 5 cm centre error, d(loss)/d(c) is 2·α·0.05 squared, α in the l1 / huber forms."""
+    a, b = offset_pair([0.05, 0.0, 0.0])
+    grad = lambda form: jax.grad(lambda c: 200 * distance_terms(a.replace(c=c), b, form, 0.01).centre_sq)(a.c)  # noqa: E731
+    np.testing.assert_allclose(jnp.linalg.norm(grad("squared")), 200 * 2 * 0.05, rtol=1e-4)
+    np.testing.assert_allclose(jnp.linalg.norm(grad("l1")), 200, rtol=1e-4)
+    np.testing.assert_allclose(jnp.linalg.norm(grad("huber")), 200, rtol=1e-4)
+
+
+def test_loss_form_settings_are_checked_and_hashable():
+    from defcorn_agent.estimator.train import EstimatorTrainConfig
+
+    identity = lambda *args: args[-2] if len(args) > 3 else args[0]  # noqa: E731
+    with pytest.raises(ValueError, match="distance form"):
+        make_estimator_loss(identity, identity, identity, identity, T, distance_form="l2")
+    with pytest.raises(ValueError, match="huber_delta"):
+        make_estimator_loss(identity, identity, identity, identity, T, distance_form="huber", huber_delta=0.0)
+    with pytest.raises(ValueError, match="distance_form"):
+        EstimatorTrainConfig(distance_form="cube")
+    with pytest.raises(ValueError, match="loss_weights"):
+        EstimatorTrainConfig(loss_weights=(1.0, 2.0))
+    from_json = EstimatorTrainConfig(distance_form="huber", loss_weights=[90, 200, 0.1])  # as a stored meta has it
+    assert from_json.loss_weights == (90.0, 200.0, 0.1)
+    assert hash(from_json) == hash(EstimatorTrainConfig(distance_form="huber", loss_weights=(90.0, 200.0, 0.1)))
