@@ -56,9 +56,11 @@ def test_acts_on_the_observation_alone(agent, agent_env):
     hyp = plan.hypotheses
     assert hyp.source == "hull" and hyp.states.c.shape[:2] == (2, 16) and plan.times["estimation"] > 0
     # the target the command names was estimated from the images, near its true centroid
-    target = info["object_poses"][info["command"]["target_index"], :3]
+    from defcorn_agent.planning.scene import true_objects
+
+    target = true_objects(info["object_specs"], info["object_poses"]).centroids[info["command"]["target_index"]]
     centres = np.asarray(hyp.states.c[0])[hyp.mask[0]]
-    assert np.linalg.norm(centres - target, axis=1).min() < 0.05
+    assert np.linalg.norm(centres - target, axis=1).min() < 0.03
     if plan.ok:
         np.testing.assert_allclose(action["path"][0], obs["qpos"][:7], atol=0.05)   # the reach starts where the arm is
     else:

@@ -72,14 +72,15 @@ def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):
     assert agent_cli.train_main(["estimator", "--workdir", str(root / "run"), "--data", str(root / "scenes"),
                                  "--export", str(tmp_path / "def")]) == 0
     capsys.readouterr()
-    assert agent_cli.eval_main(["estimation", "--weights", str(tmp_path / "def"), "--oricorn-weights", str(weights),
+    def_weights = ["--method", "def", "--weights", str(tmp_path / "def"), "--oricorn-weights", str(weights)]
+    assert agent_cli.eval_main(["estimation", *def_weights,
                                 "--data", str(root / "scenes"), "--samples", "2", "--max-scenes", "2",
                                 "--refine-steps", "2", "--out", str(tmp_path / "eval.json")]) == 0
     result = json.loads((tmp_path / "eval.json").read_text())
     assert result["num_scenes"] == 2 and result["num_ground_truth"] >= 2
     assert 0.0 <= result["AP25"] <= 1.0 and result["inference_s"] > 0 and result["paper"]["AP25"] == 0.528
     assert result["refinement_s"] > 0 and result["total_s"] == result["inference_s"] + result["refinement_s"]
-    assert agent_cli.eval_main(["estimation", "--weights", str(tmp_path / "def"), "--oricorn-weights", str(weights),
+    assert agent_cli.eval_main(["estimation", *def_weights,
                                 "--data", str(root / "scenes"), "--samples", "2", "--minutes", "0",
                                 "--out", str(tmp_path / "budget.json")]) == 0
     assert json.loads((tmp_path / "budget.json").read_text())["num_scenes"] == 1  # the budget ran out in scene 1
