@@ -274,7 +274,8 @@ class Perception:
         """Foreground and boundary probabilities (V, H, W) of the segmentation net for rgb (V, H, W, 3) uint8."""
         if self._segmenter is None:
             raise PerceptionInputError("this Perception has no segmentation net (segmenter=False): give foreground")
-        fg, boundary = _segment(*self._segmenter[:1], jnp.asarray(rgb), self._segmenter[1])
+        params, config = self._segmenter
+        fg, boundary = _segment(params, jnp.asarray(rgb), config)
         return np.asarray(fg), np.asarray(boundary)
 
     def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary):
