@@ -324,8 +324,10 @@ class Perception:
         result = result.ranked(cfg.refine_sets)
         foreground = None
         if cfg.refine_steps:
-            foreground = np.asarray(_def_foreground(self.estimator_params, jnp.asarray(rgb), jnp.asarray(intrinsics),
-                                                    jnp.asarray(extrinsics), est))
+            from defcorn_agent.estimator.model import foreground_probability
+
+            foreground = np.asarray(foreground_probability(self.estimator_params, rgb, intrinsics, extrinsics,
+                                                           config=est))
         return self._refine_and_rank(result.states, np.asarray(result.keep), np.asarray(result.confidence),
                                      foreground, intrinsics, extrinsics, result.set_scores())
 
@@ -362,12 +364,10 @@ def _segment(params, rgb, config):
     return jax.nn.sigmoid(fg), jax.nn.sigmoid(boundary)
 
 
-@functools.partial(jax.jit, static_argnames="config")
-def _def_foreground(params, rgb, intrinsics, extrinsics, config):
-    from defcorn_agent.estimator import model
-
-    cameras = model.make_cameras(intrinsics, extrinsics)
-    return jax.nn.sigmoid(model.segment(params, model.image_features(params, rgb, cameras, config), config))
+def placeholder_states(config: OricornConfig) -> ObjectState:
+    """One all-zero state with leading (1, 1): a scene in which nothing was seen, as one masked slot."""
+    return ObjectState(z=np.zeros((1, 1, 8, config.z_channels), np.float32), c=np.zeros((1, 1, 3), np.float32),
+                       p=np.zeros((1, 1, config.num_rep_points, 3), np.float32))
 
 
 def oracle_hypotheses(params, config: OricornConfig, object_specs: list[dict], object_poses,
@@ -389,4 +389,4 @@ def oracle_hypotheses(params, config: OricornConfig, object_specs: list[dict], o
 
 
 __all__ = ["EstimatorWeightsError", "Hypotheses", "METHODS", "NothingSeenError", "Perception", "PerceptionConfig", "PerceptionInputError",
-           "SOURCES", "fit_views", "oracle_hypotheses", "perturbed_sets", "validate_views"]
+           "SOURCES", "fit_views", "oracle_hypotheses", "perturbed_sets", "placeholder_states", "validate_views"]

@@ -46,14 +46,9 @@ def make_refiner(params, config: EstimatorConfig, oricorn_params, oricorn_config
 
     ray_fn = functools.partial(ray, oricorn_params, config=oricorn_config)  # one object: refine's jit keys on it
 
-    @jax.jit
-    def foreground(rgb, intrinsics, extrinsics, view_mask):
-        cameras = model.make_cameras(intrinsics, extrinsics, view_mask)
-        return jax.nn.sigmoid(model.segment(params, model.image_features(params, rgb, cameras, config), config))
-
     def refine_fn(record: dict, result: Estimate) -> tuple[Estimate, np.ndarray]:
         cams = (record["intrinsics"], record["extrinsics"], record["view_mask"])
-        target = foreground(record["rgb"], *cams)
+        target = model.foreground_probability(params, record["rgb"], *cams, config=config)
         if sets is not None:
             result = result.ranked(sets)
         out = refine(ray_fn, result.states, result.keep, target, *cams, steps=steps, stride=stride,
@@ -198,17 +193,17 @@ def evaluate_perception(perception, oricorn_params, oricorn_config: OricornConfi
     """The benchmark numbers of a ``perception.Perception`` (any method) over the scenes of a folder: AP and
     Chamfer (``evaluate_scenes``), ``centre_metrics``, and the seconds per scene (after a warm-up scene).
 
-    The best hypothesis is scored, every slot it keeps at its confidence (``Hypotheses.confidence``). ``true_masks``: the hull carves the scenes' true foreground masks instead of the
-    segmentation net's (the ceiling of the masks; the boundaries come from the true instance masks).
+    The best hypothesis is scored, every slot it keeps at its confidence (``Hypotheses.confidence``).
+    ``true_masks``: the hull carves the scenes' true foreground masks instead of the segmentation net's
+    (the ceiling of the masks; the boundaries come from the true instance masks).
     A scene in which perception sees nothing (``NothingSeenError``) counts with no prediction.
     """
-    from defcorn_agent.perception import NothingSeenError
+    from defcorn_agent.perception import NothingSeenError, placeholder_states
     from defcorn_env.scenes.spec import SceneSpec
     from defcorn_env.tasks.motion import box_array
 
     times, nothing = [], []
-    empty = ObjectState(z=np.zeros((1, 1, 8, oricorn_config.z_channels), np.float32), c=np.zeros((1, 1, 3), np.float32),
-                        p=np.zeros((1, 1, oricorn_config.num_rep_points, 3), np.float32))
+    empty = placeholder_states(oricorn_config)
 
     def predict(i: int, record: dict):
         views = np.flatnonzero(record["view_mask"])

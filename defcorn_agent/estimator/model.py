@@ -324,6 +324,14 @@ def segment(params, features: jax.Array, config: EstimatorConfig | None = None) 
     return _apply(params, "segment", features, config=config)
 
 
+@functools.partial(jax.jit, static_argnames="config")
+def foreground_probability(params, rgb, intrinsics, extrinsics, view_mask=None, config: EstimatorConfig | None = None):
+    """sigmoid(f_seg) (V, H, W) of views rgb (V, H, W, 3) with intrinsics (V, 4), extrinsics (V, 4, 4) and an
+    optional view_mask (V,) bool (jitted): the masks the refinement of DEF's samples matches."""
+    cameras = make_cameras(intrinsics, extrinsics, view_mask)
+    return jax.nn.sigmoid(segment(params, image_features(params, rgb, cameras, config), config))
+
+
 def denoise_flat(params, features, cameras: Cameras, x_t, t, config: EstimatorConfig | None = None):
     """f_den on normalised flat states: x_t (N, K), t () -> x0_hat (N, K), confidence logits (N,)."""
     return _apply(params, "denoise", features, cameras, x_t, t, config=config)

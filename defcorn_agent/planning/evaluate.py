@@ -69,7 +69,7 @@ def perception_fn(perception) -> StatesFn:
     """Estimated states from the observation alone (images, cameras, furniture boxes) by a
     ``perception.Perception`` (the hull by default, DEF with its method "def"). A scene in which it sees
     nothing gives no object."""
-    from defcorn_agent.perception import NothingSeenError
+    from defcorn_agent.perception import NothingSeenError, placeholder_states
 
     calls = [0]
 
@@ -80,11 +80,8 @@ def perception_fn(perception) -> StatesFn:
             hyp = perception(obs["images"], obs["intrinsics"], obs["extrinsics"], obs[OBS_BOXES],
                              key=jax.random.PRNGKey(perception.config.seed + calls[0]))
         except NothingSeenError:  # one masked placeholder slot
-            cfg = perception.oricorn_config
-            empty = ObjectState(z=np.zeros((1, 1, 8, cfg.z_channels), np.float32), c=np.zeros((1, 1, 3), np.float32),
-                                p=np.zeros((1, 1, cfg.num_rep_points, 3), np.float32))
-            return SceneStates(empty, np.zeros((1, 1), np.float32), np.zeros((1, 1), bool),
-                               time.perf_counter() - start)
+            return SceneStates(placeholder_states(perception.oricorn_config), np.zeros((1, 1), np.float32),
+                               np.zeros((1, 1), bool), time.perf_counter() - start)
         return SceneStates(hyp.states, hyp.radius, hyp.mask, hyp.seconds)
 
     return states_fn
