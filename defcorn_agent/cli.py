@@ -225,6 +225,8 @@ def _estimation_eval_parser(sub) -> None:
     p.add_argument("--voxel", type=float, default=PerceptionConfig.voxel, help="hull methods: voxel edge (m)")
     p.add_argument("--shrink", type=float, default=PerceptionConfig.hull_shrink,
                    help="hull methods: draw the encoded surface this far (m) inside the hull's")
+    p.add_argument("--shape-fit", action=argparse.BooleanOptionalAction, default=PerceptionConfig.shape_fit,
+                   help="hull methods: replace each hull object by the best-fitting library shape")
     p.add_argument("--min-volume", type=float, default=PerceptionConfig.min_volume,
                    help="hull methods: the least volume (m³) of an object")
     p.add_argument("--max-scenes", type=int, default=None)
@@ -263,7 +265,7 @@ def _eval_estimation(args) -> dict:
     samples = args.samples or 1
     config = PerceptionConfig(method=args.method, num_samples=samples, hypotheses=min(2, samples),
                               refine_steps=args.refine_steps, refine_stride=args.refine_stride, voxel=args.voxel,
-                              hull_shrink=args.shrink, min_volume=args.min_volume)
+                              hull_shrink=args.shrink, min_volume=args.min_volume, shape_fit=args.shape_fit)
     perception = Perception(oricorn_params, oricorn_config, config, args.weights,
                             False if args.true_masks else args.segmenter, oricorn_meta["encoder_sha256"])
     return evaluate_perception(perception, oricorn_params, oricorn_config, args.data, args.max_scenes,

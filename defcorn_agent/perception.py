@@ -3,8 +3,9 @@
 ``Perception(config)(images, intrinsics, extrinsics, boxes) -> Hypotheses``, by ``PerceptionConfig.method``:
 
 - ``"hull"`` (the default): the segmentation net's foreground masks -> the visual hull over the
-  furniture (``estimator.hull``) -> one seed state per object (``estimator.seeds``: c, p from its
-  voxels, z = f_enc of its surface) -> B sample sets, the seeds and perturbed copies, each refined by
+  furniture (``estimator.hull``) -> per object the TRAIN library shape that matches its silhouettes
+  (``estimator.shape_fit``; the hull's own voxels where none does) -> one seed state per object
+  (``estimator.seeds``: z = f_enc of that surface, c and p its centroid and parts) -> B sample sets, the seeds and perturbed copies, each refined by
   silhouette matching (Adam on the soft IoU between the foreground masks and the masks f_ray renders,
   ``estimator.refine``) -> the top H by refined IoU. The defaults (B = H = 1, no refinement) are what
   measured best: refinement against the shipped f_ray moved the seeds away from the objects.
@@ -95,6 +96,8 @@ class PerceptionConfig:
     (m, world) what is subtracted from each hull centre (``benchmarks/hull_centre_offset.py`` measures it);
     perturbed sets move each seed by N(0, seed_shift) m and turn it by N(0, seed_turn) rad about z.
     hull+def: def_first_step, the DDIM step the seeds are noised to. image_size (H, W): the masks' size.
+    shape_fit: each hull object is replaced by the TRAIN library shape whose silhouettes match it best
+    (``estimator.shape_fit``), where one matches.
     """
 
     method: str = "hull"
@@ -115,6 +118,7 @@ class PerceptionConfig:
     seed_turn: float = 0.3
     def_first_step: int = 2
     image_size: tuple[int, int] = (64, 112)
+    shape_fit: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -297,9 +301,17 @@ class Perception:
         if not objects:
             raise NothingSeenError(f"the visual hull holds no object of >= {cfg.min_volume * 1e6:g} cm³: the views' "
                                    "foreground does not meet above the furniture")
+        fits = None
+        if cfg.shape_fit:
+            from defcorn_agent.estimator.shape_fit import fit_shapes, fitted_geometry, shape_library
+
+            library = shape_library()
+            fits = [None if f is None else fitted_geometry(library, f)
+                    for f in fit_shapes(library, objects[:self.slots], cfg.voxel, foreground > cfg.hull_threshold,
+                                        intrinsics, extrinsics, boxes)]
         seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel,
                                               self.slots, seed=cfg.seed, shrink=cfg.hull_shrink,
-                                              centre_offset=cfg.hull_centre_offset)
+                                              centre_offset=cfg.hull_centre_offset, fits=fits)
         set_key, def_key = jax.random.split(key)
         sets = perturbed_sets(set_key, seeds, cfg.num_samples, cfg.seed_shift, cfg.seed_turn)
         if cfg.method == "hull+def":

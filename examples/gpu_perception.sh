@@ -3,7 +3,7 @@
 # GPU_SCENES [128] TEST scenes (the hull from the segmentation net, its ceiling with the true masks, DEF,
 # hull+def), then together, each for BENCH_MINUTES [12]: language pick-and-place with oracle and with
 # estimated states on the same seeds (0-15, 100-115: the seeds earlier runs were read on; 200-231: new),
-# Grasp-v0 and MotionPlan-v0 with both. Run it through examples/gpu_job.sh:
+# oracle on the shelf (seeds 0-31), Grasp-v0 and MotionPlan-v0 with both. Run it through examples/gpu_job.sh:
 #   source .gl/activate.sh; bash examples/gpu_job.sh examples/gpu_perception.sh "$OUT" 560
 # Products (top of runs/results): results.tgz (every JSON, Markdown table and log).
 set -u
@@ -38,6 +38,7 @@ for seed in 0 100 200; do
   bench "pickplace_oracle_$seed" pickplace --oracle --seed "$seed" --episodes "$episodes" --workers 2 &
   bench "pickplace_hull_$seed" pickplace --perception hull --seed "$seed" --episodes "$episodes" --workers 2 &
 done
+bench pickplace_oracle_shelf_0 pickplace --oracle --scene shelf --seed 0 --episodes 32 --workers 2 &
 bench grasp_hull grasp --scenes 200 --perception hull &
 bench motion_hull motion --scenes 200 --perception hull --orion-scenes 0 &
 { estimation estimation_hull_true_masks --method hull --true-masks

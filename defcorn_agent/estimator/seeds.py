@@ -74,10 +74,13 @@ def _encode(params, config: OricornConfig, points, centroids, rep_points):
 
 
 def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel: float, slots: int,
-                num_points: int = 512, seed: int = 0, shrink: float = 0.0, centre_offset=(0.0, 0.0, 0.0)
+                num_points: int = 512, seed: int = 0, shrink: float = 0.0, centre_offset=(0.0, 0.0, 0.0),
+                fits: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] | None = None
                 ) -> tuple[ObjectState, np.ndarray, np.ndarray]:
     """States with leading (slots,) of the hull's objects (module docstring), the first ``slots`` of them
     (``hull_objects`` orders them largest first); slot mask (slots,) bool and confidences (slots,).
+    ``fits`` (one per object, or None) replace an object's cloud (num_points, 3), centroid (3,) and
+    representative points (M, 3) by a fitted shape's (``shape_fit.fitted_geometry``).
 
     Padded slots repeat the last object's state (or a dummy at the origin) and are masked False.
     """
@@ -87,7 +90,11 @@ def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel:
     clouds = np.zeros((slots, num_points, 3), np.float32)
     centroids = np.zeros((slots, 3), np.float32)
     reps = np.zeros((slots, m, 3), np.float32)
+    fits = [None] * len(objects) if fits is None else list(fits)
     for k, obj in enumerate(objects):
+        if fits[k] is not None:
+            clouds[k], centroids[k], reps[k] = fits[k]
+            continue
         centroids[k] = obj.points.mean(0) - np.asarray(centre_offset, np.float32)
         centres = kmeans_centres(obj.points, REP_CLUSTERS)
         reps[k] = np.resize(centres, (m, 3))
