@@ -146,13 +146,16 @@ def make_episode_env(**kwargs) -> EpisodeEnv:
 
 def vector_env(config: PickPlaceEvalConfig) -> gym.vector.VectorEnv:
     """``min(workers, episodes)`` EpisodeEnvs: AsyncVectorEnv for several (spawned: the parent holds JAX's
-    threads; Text observations need ``shared_memory=False``), SyncVectorEnv for one."""
+    threads; Text observations need ``shared_memory=False``), SyncVectorEnv for one. Autoreset is off: every
+    round resets its envs itself (gymnasium 1.4 without shared memory would otherwise reset a finished env
+    at the next step instead of stepping it)."""
     make = functools.partial(make_episode_env, scene_kind=config.scene, num_views=config.views,
                              height=config.size[0], width=config.size[1])
     count = min(config.workers, config.episodes)
+    off = gym.vector.AutoresetMode.DISABLED
     if count == 1:
-        return gym.vector.SyncVectorEnv([make])
-    return gym.vector.AsyncVectorEnv([make] * count, shared_memory=False, context="spawn")
+        return gym.vector.SyncVectorEnv([make], autoreset_mode=off)
+    return gym.vector.AsyncVectorEnv([make] * count, shared_memory=False, context="spawn", autoreset_mode=off)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation

@@ -64,3 +64,17 @@ def test_oracle_episodes_on_two_workers(small_agent_config):
     table = markdown(result, TABLES["pickplace"])
     assert f"| success, all commands (paper: real robot) | {result['successes']} / 2 " in table
     assert "| success, fetch | " in table and "| grounding (s, median; paper: GPU) | " in table
+
+
+def test_every_round_of_the_vector_env_steps_its_episodes():
+    from defcorn_agent.pickplace_eval import vector_env
+
+    config = PickPlaceEvalConfig(episodes=2, views=2, size=(32, 32), templates=("fetch",), workers=2)
+    envs = vector_env(config)
+    try:
+        for first in (0, 2):  # the second round steps envs that the first one finished
+            envs.reset(seed=[first, first + 1], options={"episodes": {first: ("fetch",), first + 1: ("fetch",)}})
+            _, _, terminated, truncated, info = envs.step([[], []])
+            assert [o.success for o in info["outcome"]] == [False, False] and all(truncated) and not any(terminated)
+    finally:
+        envs.close()
