@@ -20,9 +20,8 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from defcorn_agent.oricorn.state import ObjectState
+from defcorn_env.objects import SYMMETRIC_CATEGORIES
 
-# Rotationally symmetric about their vertical (object z) axis; "mug" and "camera" are not.
-SYMMETRIC_CATEGORIES = frozenset({"bowl", "bottle", "cup", "can"})
 # Sampling box half-size around c: max(_MIN_HALF_EXTENT, 2 * max|p - c| + _MARGIN), metres.
 _MIN_HALF_EXTENT = 0.15
 _MARGIN = 0.05

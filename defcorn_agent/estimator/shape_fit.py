@@ -38,14 +38,16 @@ import numpy as np
 
 from defcorn_agent.estimator.hull import HullObject, support_boxes
 from defcorn_agent.estimator.model import project_points
+from defcorn_env.objects import (CATEGORIES, COLOURS, MATERIALS, SYMMETRIC_CATEGORIES, ObjectSpec, build_object,
+                                 library_shape_ids)
 from defcorn_env.paths import ASSETS_DIR
-
-SYMMETRIC_CATEGORIES = ("bowl", "bottle", "cup", "can")  # shapes of revolution: one yaw is enough
-
 
 @dataclass(frozen=True)
 class ShapeFitConfig:
-    """The pose search of the module docstring (metres, radians)."""
+    """The pose search of the module docstring: candidate ``scales``, ``yaws`` turns over 2 pi (asymmetric
+    shapes), the ``refine_top`` moved on a grid of 2 ``shift_steps`` + 1 steps of ``shift`` m per axis, crop
+    sizes (pixels) to choose from, the least IoU of a fit, the points a candidate is splatted from, and the
+    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below)."""
 
     scales: tuple[float, ...] = (0.9, 1.0, 1.1)
     yaws: int = 8
@@ -89,8 +91,6 @@ LIBRARY_FILE = ASSETS_DIR / "shape_library" / "train.npz"
 
 def build_shape_library(split: str = "train", points: int = 512, seed: int = 0) -> ShapeLibrary:
     """Every library shape of ``split`` (all categories) at scale 1, ``points`` surface samples each."""
-    from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS, ObjectSpec, build_object, library_shape_ids
-
     rows = []
     for category in CATEGORIES:
         for shape_id in library_shape_ids(category, split):
@@ -282,5 +282,5 @@ def fitted_geometry(library: ShapeLibrary, fit: ShapeFit) -> tuple[np.ndarray, n
     return cloud, centroid[0], reps
 
 
-__all__ = ["LIBRARY_FILE", "SYMMETRIC_CATEGORIES", "ShapeFit", "ShapeFitConfig", "ShapeLibrary", "build_shape_library",
+__all__ = ["LIBRARY_FILE", "ShapeFit", "ShapeFitConfig", "ShapeLibrary", "build_shape_library",
            "fit_shapes", "fitted_geometry", "place", "save_shape_library", "shape_library", "silhouette_iou"]

@@ -9,11 +9,11 @@ from .asset import NUM_REP_POINTS, ObjectAsset, build_object, representative_poi
 from .decompose import COACD_PARAMS, SHIPPED_CACHE_DIR, DecompositionFallbackWarning, convex_parts, mesh_key
 from .folder import load_mesh_folder
 from .shapes import SIZE_RANGES, TEST_BANDS, canonical_mesh, library_shape_ids, shape_params
-from .spec import CATEGORIES, SPLITS, USER_CATEGORY, ObjectSpec
+from .spec import CATEGORIES, SPLITS, SYMMETRIC_CATEGORIES, USER_CATEGORY, ObjectSpec
 from .usermesh import load_user_mesh
 
 __all__ = [
-    "CATEGORIES", "COACD_PARAMS", "COLOURS", "MATERIALS", "NUM_REP_POINTS", "SHIPPED_CACHE_DIR",
+    "CATEGORIES", "COACD_PARAMS", "COLOURS", "MATERIALS", "NUM_REP_POINTS", "SHIPPED_CACHE_DIR", "SYMMETRIC_CATEGORIES",
     "SIZE_RANGES", "SPLITS", "TEST_BANDS", "USER_CATEGORY", "DecompositionFallbackWarning",
     "ObjectAsset", "ObjectSpec", "build_object", "canonical_mesh", "convex_parts",
     "library_shape_ids", "load_mesh_folder", "load_user_mesh", "material_params", "mesh_key",

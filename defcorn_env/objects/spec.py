@@ -9,6 +9,7 @@ from typing import Any
 from .appearance import COLOURS, MATERIALS
 
 CATEGORIES = ("bowl", "bottle", "cup", "can", "mug", "camera")
+SYMMETRIC_CATEGORIES = frozenset({"bowl", "bottle", "cup", "can"})  # shapes of revolution about their z axis
 SPLITS = ("train", "test", "user")
 USER_CATEGORY = "object"  # category of a user mesh whose file stem names no known category
 
