@@ -175,6 +175,7 @@ def fit_views(images: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int])
     return out, intrinsics * scale
 
 
+@functools.partial(jax.jit, static_argnames="count")
 def perturbed_sets(key: jax.Array, states: ObjectState, count: int, shift: float, turn: float) -> ObjectState:
     """(count, N, ...) sample sets from states (N, ...): the states themselves, then copies each slot of
     which is moved by N(0, shift) m and turned by N(0, turn) rad about the vertical through its c."""

@@ -10,7 +10,8 @@ search explain each hull object better:
    the shapes of revolution: bowls, bottles, cups, cans), its base on the support under the object and
    its axis at the object's voxel centre in xy; only those whose height is within ``height_tolerance``
    (below, above) of the hull's, less ``height_per_reach`` times the hull's reach from its axis below
-   (cameras that look down leave a cone above a wide object uncarved: its hull is taller than it);
+   (cameras that look down leave a cone above a wide object uncarved: its hull is taller than it), and
+   whose reach from the axis is within ``reach_tolerance`` of the hull's;
 2. score (``silhouette_iou``, jitted): the candidate's surface points (the first ``score_points``: the
    samples are uniform) are projected into every view and splatted into a crop about the object; the
    score is the mean over views of the IoU between that silhouette and the object's *footprint* (the
@@ -38,27 +39,31 @@ import numpy as np
 
 from defcorn_agent.estimator.hull import HullObject, support_boxes
 from defcorn_agent.estimator.model import project_points
+from defcorn_env.conventions import project
 from defcorn_env.objects import (CATEGORIES, COLOURS, MATERIALS, SYMMETRIC_CATEGORIES, ObjectSpec, build_object,
                                  library_shape_ids)
 from defcorn_env.paths import ASSETS_DIR
+from defcorn_env.render.cameras import MAX_VIEWS
 
 @dataclass(frozen=True)
 class ShapeFitConfig:
     """The pose search of the module docstring: candidate ``scales``, ``yaws`` turns over 2 pi (asymmetric
     shapes), the ``refine_top`` moved on a grid of 2 ``shift_steps`` + 1 steps of ``shift`` m per axis, crop
-    sizes (pixels) to choose from, the least IoU of a fit, the points a candidate is splatted from, and the
-    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below)."""
+    sizes (pixels) to choose from (larger footprints are pooled), the least IoU of a fit, the points a candidate is splatted from, and the
+    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below) and
+    the reach window (m, below / above the hull's largest horizontal distance from its centre)."""
 
     scales: tuple[float, ...] = (0.9, 1.0, 1.1)
     yaws: int = 8
     refine_top: int = 8
     shift: float = 0.005
     shift_steps: int = 3
-    crops: tuple[int, ...] = (24, 32, 48, 64)
+    crops: tuple[int, ...] = (24, 32)
     min_iou: float = 0.5
     score_points: int = 160
     height_tolerance: tuple[float, float] = (0.03, 0.015)
     height_per_reach: float = 0.8
+    reach_tolerance: tuple[float, float] = (0.05, 0.025)
 
 
 class ShapeLibrary(NamedTuple):
@@ -135,11 +140,12 @@ def place(points: jax.Array, scale: jax.Array, yaw: jax.Array, base: jax.Array) 
 
 
 def silhouette_iou(points: jax.Array, footprint: jax.Array, corner: jax.Array, intrinsics: jax.Array,
-                   extrinsics: jax.Array, crop: int) -> jax.Array:
-    """Mean over views of the IoU between each candidate's splatted silhouette and the footprint.
+                   extrinsics: jax.Array, crop: int, view_mask: jax.Array | None = None) -> jax.Array:
+    """Mean over the valid views of the IoU between each candidate's splatted silhouette and the footprint.
 
     points (C, P, 3) world; footprint (V, crop, crop) bool, the object's pixels in a crop whose top-left
-    pixel is corner (V, 2) (row, col); intrinsics (V, 4), extrinsics (V, 4, 4) -> (C,) IoU in [0, 1].
+    pixel is corner (V, 2) (row, col); intrinsics (V, 4), extrinsics (V, 4, 4); view_mask (V,) bool
+    (default all) -> (C,) IoU in [0, 1].
     The IoU is scaled by the share of the candidate's points inside the crop.
     """
 
@@ -156,7 +162,9 @@ def silhouette_iou(points: jax.Array, footprint: jax.Array, corner: jax.Array, i
         union = jnp.sum(cand | fp, axis=-1)
         return inter / jnp.maximum(union, 1) * jnp.mean(inside, axis=-1)
 
-    return jnp.mean(jax.vmap(one_view, out_axes=1)(footprint, corner, intrinsics, extrinsics), axis=1)
+    iou = jax.vmap(one_view, out_axes=1)(footprint, corner, intrinsics, extrinsics)
+    valid = jnp.ones(len(footprint), bool) if view_mask is None else view_mask
+    return jnp.sum(jnp.where(valid, iou, 0.0), axis=1) / jnp.maximum(jnp.sum(valid), 1)
 
 
 def _close(masks: jax.Array) -> jax.Array:
@@ -167,31 +175,35 @@ def _close(masks: jax.Array) -> jax.Array:
 
 
 def _footprints(obj: HullObject, voxel: float, foreground: np.ndarray, intrinsics, extrinsics,
-                crops: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The object's foreground pixels per view (V, crop, crop) bool, each crop centred on them, the crops'
-    corners (V, 2) (row, col) and the crop: the least of ``crops`` twice the footprints' largest side."""
+                crops: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The object's foreground pixels per view in crops centred on them: footprints (V, crop, crop) bool,
+    the crops' corners (V, 2) (row, col), the crop (the least of ``crops`` twice the footprints' largest
+    side) and the pixel stride: footprints too large for the largest crop are pooled by that stride."""
     offsets = np.stack(np.meshgrid(*[(-0.25, 0.25)] * 3, indexing="ij"), -1).reshape(-1, 3) * voxel
-    samples = jnp.asarray((obj.points[:, None] + offsets[None]).reshape(-1, 3))
+    samples = (obj.points[:, None] + offsets[None]).reshape(-1, 3)
     height, width = foreground.shape[1:]
     pixels = []
     for v in range(len(intrinsics)):
-        uv, depth = project_points(samples, jnp.asarray(intrinsics[v]), jnp.asarray(extrinsics[v]))
-        uv = np.floor(np.asarray(uv)).astype(np.int64)
-        keep = (np.asarray(depth) > 1e-2) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+        uv, depth = project(samples, intrinsics[v], extrinsics[v])
+        keep = depth > 1e-2
+        uv = np.floor(np.where(keep[:, None], uv, -1.0)).astype(np.int64)
+        keep &= (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         uv = uv[keep]
         pixels.append(uv[foreground[v, uv[:, 1], uv[:, 0]]][:, ::-1])                  # (row, col)
     side = max([int(np.ptp(p, axis=0).max()) + 1 for p in pixels if len(p)] or [1])
-    crop = next((c for c in crops if c >= 2 * side), crops[-1])
+    stride = max(1, int(np.ceil(2 * side / crops[-1])))
+    crop = next(c for c in crops if c * stride >= 2 * side or c == crops[-1])
     footprints = np.zeros((len(intrinsics), crop, crop), bool)
     corners = np.zeros((len(intrinsics), 2), np.int32)
     for v, pix in enumerate(pixels):
         if not len(pix):
             continue
+        pix = pix // stride
         corners[v] = (pix.min(0) + pix.max(0)) // 2 - crop // 2
         local = pix - corners[v]
         ok = np.all((local >= 0) & (local < crop), axis=1)
         footprints[v, local[ok, 0], local[ok, 1]] = True
-    return footprints, corners, crop
+    return footprints, corners, crop, stride
 
 
 def _support_height(obj: HullObject, boxes: np.ndarray, voxel: float) -> float:
@@ -211,25 +223,26 @@ def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, f
 
     foreground (V, H, W) bool: the masks the hull was carved from (thresholded)."""
     foreground = np.asarray(foreground, bool)
-    intrinsics, extrinsics = jnp.asarray(intrinsics, jnp.float32), jnp.asarray(extrinsics, jnp.float32)
+    intrinsics, extrinsics = np.asarray(intrinsics, np.float32), np.asarray(extrinsics, np.float32)
     shapes, scales, yaws = _candidates(library, config)
+    cand_height = library.height[shapes] * scales
+    cand_reach = np.linalg.norm(library.points[..., :2], axis=-1).max(1)[shapes] * scales
     canonical = jnp.asarray(library.points[:, :config.score_points])
     fits = []
     for obj in objects:
-        footprint, corner, crop = _footprints(obj, voxel, foreground, np.asarray(intrinsics),
-                                              np.asarray(extrinsics), config.crops)
+        footprint, corner, crop, stride = _footprints(obj, voxel, foreground, intrinsics, extrinsics, config.crops)
         base0 = np.array([*obj.points[:, :2].mean(0), _support_height(obj, boxes, voxel)], np.float32)
         height = float(obj.points[:, 2].max()) + voxel / 2 - base0[2]
         reach = float(np.linalg.norm(obj.points[:, :2] - base0[:2], axis=1).max())
-        cand_height = library.height[shapes] * scales
         below, above = config.height_tolerance
         below += config.height_per_reach * reach
-        near = np.nonzero((cand_height >= height - below) & (cand_height <= height + above))[0]
+        near = np.nonzero((cand_height >= height - below) & (cand_height <= height + above)
+                          & (cand_reach <= reach + config.reach_tolerance[1])
+                          & (cand_reach >= reach - config.reach_tolerance[0]))[0]
         if not len(near):
             fits.append(None)
             continue
-        score = functools.partial(_score, canonical, jnp.asarray(footprint), jnp.asarray(corner), intrinsics,
-                                  extrinsics, crop)
+        score = functools.partial(_score, canonical, footprint, corner, intrinsics / stride, extrinsics, crop)
         iou = score(shapes[near], scales[near], yaws[near], np.broadcast_to(base0, (len(near), 3)))
         top = near[np.argsort(-iou)[:config.refine_top]]
         steps = np.arange(-config.shift_steps, config.shift_steps + 1) * config.shift
@@ -258,18 +271,28 @@ _CHUNK = 512  # candidates scored per jitted call (a fixed shape: one compilatio
 
 
 @functools.partial(jax.jit, static_argnames="crop")
-def _score_chunk(canonical, shapes, scales, yaws, bases, footprint, corner, intrinsics, extrinsics, crop: int):
+def _score_chunk(canonical, shapes, scales, yaws, bases, footprint, corner, intrinsics, extrinsics, view_mask,
+                 crop: int):
     return silhouette_iou(place(canonical[shapes], scales, yaws, bases), footprint, corner, intrinsics, extrinsics,
-                          crop)
+                          crop, view_mask)
 
 
 def _score(canonical, footprint, corner, intrinsics, extrinsics, crop, shapes, scales, yaws, bases) -> np.ndarray:
-    """(C,) IoU of candidates given as rows (C,) of shape, scale, yaw and bases (C, 3), in fixed-size chunks."""
+    """(C,) IoU of candidates given as rows (C,) of shape, scale, yaw and bases (C, 3), in fixed-size chunks
+    over ``MAX_VIEWS`` views (padded views are masked out): one compilation per crop size."""
+    views = len(footprint)
+
+    def pad(x):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.repeat(x[:1], MAX_VIEWS - views, axis=0)])
+
+    footprint, corner, intrinsics, extrinsics = (pad(x) for x in (footprint, corner, intrinsics, extrinsics))
+    view_mask = jnp.arange(MAX_VIEWS) < views
     out = []
     for lo in range(0, len(shapes), _CHUNK):
         idx = np.resize(np.arange(lo, min(lo + _CHUNK, len(shapes))), _CHUNK)
         iou = _score_chunk(canonical, shapes[idx], scales[idx], yaws[idx], bases[idx], footprint, corner,
-                           intrinsics, extrinsics, crop)
+                           intrinsics, extrinsics, view_mask, crop)
         out.append(np.asarray(iou)[:min(_CHUNK, len(shapes) - lo)])
     return np.concatenate(out)
 
