@@ -10,8 +10,7 @@ search explain each hull object better:
    the shapes of revolution: bowls, bottles, cups, cans), its base on the support under the object and
    its axis at the object's voxel centre in xy; only those whose height is within ``height_tolerance``
    (below, above) of the hull's, less ``height_per_reach`` times the hull's reach from its axis below
-   (cameras that look down leave a cone above a wide object uncarved: its hull is taller than it), and
-   whose reach from the axis is within ``reach_tolerance`` of the hull's;
+   (cameras that look down leave a cone above a wide object uncarved: its hull is taller than it);
 2. score (``silhouette_iou``, jitted): the candidate's surface points (the first ``score_points``: the
    samples are uniform) are projected into every view and splatted into a crop about the object; the
    score is the mean over views of the IoU between that silhouette and the object's *footprint* (the
@@ -50,20 +49,18 @@ class ShapeFitConfig:
     """The pose search of the module docstring: candidate ``scales``, ``yaws`` turns over 2 pi (asymmetric
     shapes), the ``refine_top`` moved on a grid of 2 ``shift_steps`` + 1 steps of ``shift`` m per axis, crop
     sizes (pixels) to choose from (larger footprints are pooled), the least IoU of a fit, the points a candidate is splatted from, and the
-    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below) and
-    the reach window (m, below / above the hull's largest horizontal distance from its centre)."""
+    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below)."""
 
     scales: tuple[float, ...] = (0.9, 1.0, 1.1)
     yaws: int = 8
     refine_top: int = 8
     shift: float = 0.005
     shift_steps: int = 3
-    crops: tuple[int, ...] = (24, 32)
+    crops: tuple[int, ...] = (24, 32, 48, 64)
     min_iou: float = 0.5
     score_points: int = 160
     height_tolerance: tuple[float, float] = (0.03, 0.015)
     height_per_reach: float = 0.8
-    reach_tolerance: tuple[float, float] = (0.05, 0.025)
 
 
 class ShapeLibrary(NamedTuple):
@@ -226,7 +223,6 @@ def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, f
     intrinsics, extrinsics = np.asarray(intrinsics, np.float32), np.asarray(extrinsics, np.float32)
     shapes, scales, yaws = _candidates(library, config)
     cand_height = library.height[shapes] * scales
-    cand_reach = np.linalg.norm(library.points[..., :2], axis=-1).max(1)[shapes] * scales
     canonical = jnp.asarray(library.points[:, :config.score_points])
     fits = []
     for obj in objects:
@@ -236,9 +232,7 @@ def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, f
         reach = float(np.linalg.norm(obj.points[:, :2] - base0[:2], axis=1).max())
         below, above = config.height_tolerance
         below += config.height_per_reach * reach
-        near = np.nonzero((cand_height >= height - below) & (cand_height <= height + above)
-                          & (cand_reach <= reach + config.reach_tolerance[1])
-                          & (cand_reach >= reach - config.reach_tolerance[0]))[0]
+        near = np.nonzero((cand_height >= height - below) & (cand_height <= height + above))[0]
         if not len(near):
             fits.append(None)
             continue
