@@ -5,10 +5,11 @@
 - ``"hull"`` (the default): the segmentation net's foreground masks -> the visual hull over the
   furniture (``estimator.hull``) -> per object the TRAIN library shape that matches its silhouettes
   (``estimator.shape_fit``; the hull's own voxels where none does) -> one seed state per object
-  (``estimator.seeds``: z = f_enc of that surface, c and p its centroid and parts) -> B sample sets, the seeds and perturbed copies, each refined by
-  silhouette matching (Adam on the soft IoU between the foreground masks and the masks f_ray renders,
-  ``estimator.refine``) -> the top H by refined IoU. The defaults (B = H = 1, no refinement) are what
-  measured best: refinement against the shipped f_ray moved the seeds away from the objects.
+  (``estimator.seeds``: z = f_enc of that surface, c and p its centroid and parts) -> B sample sets,
+  the seeds and perturbed copies, each refined by silhouette matching (Adam on the soft IoU between the
+  foreground masks and the masks f_ray renders, ``estimator.refine``) -> the top H by refined IoU. The
+  defaults (B = H = 1, no refinement) are what measured best: refinement against the shipped f_ray moved
+  the seeds away from the objects.
 - ``"def"`` (the paper): B diffusion sample sets from pure noise, refined the same way against the
   estimator's own f_seg masks, top H by IoU (without refinement by mean confidence).
 - ``"hull+def"``: DEF started from the hull's seeds (SDEdit: noised to an intermediate DDIM step,
@@ -275,6 +276,13 @@ class Perception:
                           None if target is None else np.asarray(target))
 
     # ------------------------------------------------------------------ methods
+    @functools.cached_property
+    def _shape_space(self):
+        """The shape fit's candidates over the shipped library, built at the first fit (``shape_fit.search_space``)."""
+        from defcorn_agent.estimator.shape_fit import search_space, shape_library
+
+        return search_space(shape_library())
+
     def segment(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Foreground and boundary probabilities (V, H, W) of the segmentation net for rgb (V, H, W, 3) uint8."""
         if self._segmenter is None:
@@ -304,11 +312,11 @@ class Perception:
                                    "foreground does not meet above the furniture")
         fits = None
         if cfg.shape_fit:
-            from defcorn_agent.estimator.shape_fit import fit_shapes, fitted_geometry, shape_library
+            from defcorn_agent.estimator.shape_fit import fit_shapes, fitted_geometry
 
-            library = shape_library()
-            fits = [None if f is None else fitted_geometry(library, f)
-                    for f in fit_shapes(library, objects[:self.slots], cfg.voxel, foreground > cfg.hull_threshold,
+            space = self._shape_space
+            fits = [None if f is None else fitted_geometry(space.library, f)
+                    for f in fit_shapes(space, objects[:self.slots], cfg.voxel, foreground > cfg.hull_threshold,
                                         intrinsics, extrinsics, boxes)]
         seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel,
                                               self.slots, seed=cfg.seed, shrink=cfg.hull_shrink,

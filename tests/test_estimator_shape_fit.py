@@ -5,7 +5,7 @@ import pytest
 
 from defcorn_agent.estimator.hull import hull_objects, visual_hull
 from defcorn_agent.estimator.shape_fit import (ShapeFitConfig, build_shape_library, fit_shapes, fitted_geometry, place,
-                                               shape_library, silhouette_iou)
+                                               search_space, shape_library, silhouette_iou)
 from defcorn_env.objects import ObjectSpec, build_object
 from test_estimator_hull import TABLE, _camera
 
@@ -74,7 +74,7 @@ def test_fit_of_an_unseen_test_shape_is_tighter_than_its_hull(library, spec, yaw
     hull = visual_hull(masks, INTR, EXTR, np.ones(3, bool), TABLE)
     objects = hull_objects(hull)
     assert len(objects) == 1
-    fit, = fit_shapes(library, objects, 0.01, masks > 0.5, INTR, EXTR, TABLE)
+    fit, = fit_shapes(search_space(library), objects, 0.01, masks > 0.5, INTR, EXTR, TABLE)
     assert fit is not None and fit.iou > 0.6, fit
     cloud, centroid, reps = fitted_geometry(library, fit)
     true_centroid = np.asarray(place(jnp.asarray(build_object(spec).centroid[None]), jnp.float32(1.0),
@@ -91,7 +91,8 @@ def test_fit_of_an_unseen_test_shape_is_tighter_than_its_hull(library, spec, yaw
 def test_no_fit_below_the_least_iou(library):
     truth = _world(ObjectSpec("can", 0, "test", 1.0, "red", "matte"), 0.0, (0.0, 0.0))
     objects = hull_objects(visual_hull(_masks(truth), INTR, EXTR, np.ones(3, bool), TABLE))
-    fits = fit_shapes(library, objects, 0.01, _masks(truth) > 0.5, INTR, EXTR, TABLE, ShapeFitConfig(min_iou=1.01))
+    space = search_space(library, ShapeFitConfig(min_iou=1.01))
+    fits = fit_shapes(space, objects, 0.01, _masks(truth) > 0.5, INTR, EXTR, TABLE)
     assert fits == [None]
 
 

@@ -44,12 +44,14 @@ from defcorn_env.objects import (CATEGORIES, COLOURS, MATERIALS, SYMMETRIC_CATEG
 from defcorn_env.paths import ASSETS_DIR
 from defcorn_env.render.cameras import MAX_VIEWS
 
+
 @dataclass(frozen=True)
 class ShapeFitConfig:
     """The pose search of the module docstring: candidate ``scales``, ``yaws`` turns over 2 pi (asymmetric
     shapes), the ``refine_top`` moved on a grid of 2 ``shift_steps`` + 1 steps of ``shift`` m per axis, crop
-    sizes (pixels) to choose from (larger footprints are pooled), the least IoU of a fit, the points a candidate is splatted from, and the
-    height window (m, below / above the hull's; ``height_per_reach`` m per m of reach widens it below)."""
+    sizes (pixels) to choose from (larger footprints are pooled), the least IoU of a fit, the points a
+    candidate is splatted from, and the height window (m, below / above the hull's; ``height_per_reach``
+    m per m of reach widens it below)."""
 
     scales: tuple[float, ...] = (0.9, 1.0, 1.1)
     yaws: int = 8
@@ -76,6 +78,19 @@ class ShapeLibrary(NamedTuple):
     rep_points: np.ndarray
     symmetric: np.ndarray
     names: tuple[str, ...]
+
+
+class SearchSpace(NamedTuple):
+    """The candidates of a library under a config, built once (``search_space``): rows (C,) of shape index,
+    scale, yaw (rad) and height (m), and the scored points of every shape (S, score_points, 3) on the device."""
+
+    library: ShapeLibrary
+    config: ShapeFitConfig
+    shapes: np.ndarray
+    scales: np.ndarray
+    yaws: np.ndarray
+    heights: np.ndarray
+    canonical: jax.Array
 
 
 class ShapeFit(NamedTuple):
@@ -213,17 +228,25 @@ def _support_height(obj: HullObject, boxes: np.ndarray, voxel: float) -> float:
     return max(tops) if tops else bottom
 
 
-def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, foreground: np.ndarray,
-               intrinsics: np.ndarray, extrinsics: np.ndarray, boxes: np.ndarray,
-               config: ShapeFitConfig = ShapeFitConfig()) -> list[ShapeFit | None]:
-    """The best library candidate per hull object (module docstring), None where its IoU < ``min_iou``.
+def search_space(library: ShapeLibrary, config: ShapeFitConfig = ShapeFitConfig()) -> SearchSpace:
+    """Every candidate of ``library`` under ``config`` (one yaw for the symmetric shapes)."""
+    turns = np.arange(config.yaws) * 2 * np.pi / config.yaws
+    rows = [(s, scale, yaw) for s in range(len(library.names)) for scale in config.scales
+            for yaw in (turns[:1] if library.symmetric[s] else turns)]
+    shapes, scales, yaws = (np.array(col) for col in zip(*rows))
+    shapes, scales, yaws = shapes.astype(np.int32), scales.astype(np.float32), yaws.astype(np.float32)
+    return SearchSpace(library, config, shapes, scales, yaws, library.height[shapes] * scales,
+                       jnp.asarray(library.points[:, :config.score_points]))
+
+
+def fit_shapes(space: SearchSpace, objects: list[HullObject], voxel: float, foreground: np.ndarray,
+               intrinsics: np.ndarray, extrinsics: np.ndarray, boxes: np.ndarray) -> list[ShapeFit | None]:
+    """The best candidate of ``space`` per hull object (module docstring), None where its IoU < ``min_iou``.
 
     foreground (V, H, W) bool: the masks the hull was carved from (thresholded)."""
+    config, shapes, scales, yaws = space.config, space.shapes, space.scales, space.yaws
     foreground = np.asarray(foreground, bool)
     intrinsics, extrinsics = np.asarray(intrinsics, np.float32), np.asarray(extrinsics, np.float32)
-    shapes, scales, yaws = _candidates(library, config)
-    cand_height = library.height[shapes] * scales
-    canonical = jnp.asarray(library.points[:, :config.score_points])
     fits = []
     for obj in objects:
         footprint, corner, crop, stride = _footprints(obj, voxel, foreground, intrinsics, extrinsics, config.crops)
@@ -232,11 +255,11 @@ def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, f
         reach = float(np.linalg.norm(obj.points[:, :2] - base0[:2], axis=1).max())
         below, above = config.height_tolerance
         below += config.height_per_reach * reach
-        near = np.nonzero((cand_height >= height - below) & (cand_height <= height + above))[0]
+        near = np.nonzero((space.heights >= height - below) & (space.heights <= height + above))[0]
         if not len(near):
             fits.append(None)
             continue
-        score = functools.partial(_score, canonical, footprint, corner, intrinsics / stride, extrinsics, crop)
+        score = functools.partial(_score, space.canonical, footprint, corner, intrinsics / stride, extrinsics, crop)
         iou = score(shapes[near], scales[near], yaws[near], np.broadcast_to(base0, (len(near), 3)))
         top = near[np.argsort(-iou)[:config.refine_top]]
         steps = np.arange(-config.shift_steps, config.shift_steps + 1) * config.shift
@@ -250,15 +273,6 @@ def fit_shapes(library: ShapeLibrary, objects: list[HullObject], voxel: float, f
         fit = ShapeFit(int(shapes[k]), float(scales[k]), float(yaws[k]), moved[best], float(iou2[best]))
         fits.append(fit if fit.iou >= config.min_iou else None)
     return fits
-
-
-def _candidates(library: ShapeLibrary, config: ShapeFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows (C,) of shape index, scale and yaw (rad) over the library (one yaw for symmetric shapes)."""
-    turns = np.arange(config.yaws) * 2 * np.pi / config.yaws
-    rows = [(s, scale, yaw) for s in range(len(library.names)) for scale in config.scales
-            for yaw in (turns[:1] if library.symmetric[s] else turns)]
-    shapes, scales, yaws = (np.array(col) for col in zip(*rows))
-    return shapes.astype(np.int32), scales.astype(np.float32), yaws.astype(np.float32)
 
 
 _CHUNK = 512  # candidates scored per jitted call (a fixed shape: one compilation)
@@ -299,5 +313,6 @@ def fitted_geometry(library: ShapeLibrary, fit: ShapeFit) -> tuple[np.ndarray, n
     return cloud, centroid[0], reps
 
 
-__all__ = ["LIBRARY_FILE", "ShapeFit", "ShapeFitConfig", "ShapeLibrary", "build_shape_library",
-           "fit_shapes", "fitted_geometry", "place", "save_shape_library", "shape_library", "silhouette_iou"]
+__all__ = ["LIBRARY_FILE", "SearchSpace", "ShapeFit", "ShapeFitConfig", "ShapeLibrary", "build_shape_library",
+           "fit_shapes", "fitted_geometry", "place", "save_shape_library", "search_space", "shape_library",
+           "silhouette_iou"]
