@@ -63,6 +63,19 @@ def test_every_command_the_env_generates_parses_back():
     ("put the can on the bowl please", "can", "bowl", "up"),
     ("Place the bottle onto the shiny camera.", "bottle", "shiny camera", "up"),
     ("Move\tthe  can   to the   left  of the bowl", "can", "bowl", "left"),
+    # words people use: a polite frame, more fetch verbs, a closing "for me" / "please"
+    ("Could you hand me the blue bottle?", "blue bottle", None, None),
+    ("can you give me the shiny mug", "shiny mug", None, None),
+    ("Please bring me the red can.", "red can", None, None),
+    ("Would you pass me a cup, please?", "cup", None, None),
+    ("could you please pass me the matte bowl for me", "matte bowl", None, None),
+    ("Pick up the mug.", "mug", None, None),
+    ("pick up a transparent bottle please", "transparent bottle", None, None),
+    ("Grab the camera!", "camera", None, None),
+    ("Can you grab the green cup for me?", "green cup", None, None),
+    ("Could you put the mug on top of the bowl?", "mug", "bowl", "up"),
+    ("Please put the can to the right of the cup, please.", "can", "cup", "right"),
+    ("Fetch the can ...", "can", None, None),
 ])
 def test_templates_and_variants(text, target, goal, relation):
     assert parse_command(text) == ParsedCommand(text, target, goal, relation)
@@ -83,7 +96,9 @@ def test_phrases_and_frozen():
 
 
 @pytest.mark.parametrize("text, reason", [
-    ("", "none of the supported verbs"),
+    ("", "empty command"),
+    ("   \t ", "empty command"),
+    ("?!", "empty command"),
     ("Dance with the mug.", "none of the supported verbs"),
     ("Give the mug", "none of the supported verbs"),
     ("Fetch", "no target object"),
@@ -91,7 +106,20 @@ def test_phrases_and_frozen():
     ("Give me the mug on top of the bowl", "no relation"),
     ("Place", "no target object"),
     ("Place the mug.", "no spatial relation"),
-    ("Place the mug next to the bowl", "no spatial relation"),
+    ("Place the mug next to the bowl", "'next to' is not a supported relation"),
+    ("Put the mug next to the bowl.", "'next to' is not a supported relation; the six supported ones are left "
+                                      "('to the left of'), right ('to the right of'), front ('in front of'), behind "
+                                      "('behind'), inside ('inside of'), up ('on top of')"),
+    ("Put the can under the camera", "'under' is not a supported relation"),
+    ("Could you place the cup beside the bowl?", "'beside' is not a supported relation"),
+    ("Fetch the mug next to the bowl", "no relation"),
+    ("Fetch the mug and the can.", "one target object is expected, 'mug and the can' names more than one"),
+    ("Give me the mug, the can", "one target object is expected"),
+    ("Grab the red mug or the blue cup", "one target object is expected"),
+    ("Put the mug and the can in the bowl", "one target object is expected"),
+    ("Place the mug on the bowl and the cup", "one goal object is expected"),
+    ("Could you dance with the mug?", "none of the supported verbs"),
+    ("Pick the mug up", "none of the supported verbs"),
     ("Place the mug to the left of", "no goal object"),
     ("Move to the left of the bowl", "no target object"),
     ("Place the mug to the left of the bowl behind the can", "exactly one relation"),

@@ -125,6 +125,28 @@ def test_spec_json_round_trip_and_validation():
         ObjectSpec.from_dict({**spec.to_dict(), "size": 2})
 
 
+def test_a_per_axis_scale_is_a_tuple_that_survives_json():
+    spec = _spec(scale=np.array([1.5, 1, 1]))
+    assert spec.scale == (1.5, 1.0, 1.0) and all(type(v) is float for v in spec.scale)
+    back = ObjectSpec.from_dict(json.loads(json.dumps(spec.to_dict())))   # the tuple comes back as a list
+    assert back == spec and hash(back) == hash(spec) and back.scale == (1.5, 1.0, 1.0)
+    for bad in ((1.5, 1.0), (1.5, 1.0, 1.0, 1.0), (1.0, -1.0, 1.0), (1.0, float("nan"), 1.0), ("1", 1, 1),
+                (True, 1, 1), True, None, "1.5", np.ones((1, 3))):
+        with pytest.raises(ValueError, match="scale must be a positive finite number or three of them"):
+            _spec(scale=bad)
+
+
+def test_parts_and_points_stretch_with_a_per_axis_scale():
+    a, b = build_object(_spec("bottle", 3, scale=1.0)), build_object(_spec("bottle", 3, scale=(1.5, 1.0, 0.8)))
+    stretch = np.array([1.5, 1.0, 0.8])
+    np.testing.assert_allclose(b.mesh.extents, stretch * a.mesh.extents, rtol=1e-9)
+    np.testing.assert_allclose(b.centroid, stretch * a.centroid, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(b.centroid, b.mesh.center_mass, atol=1e-6)
+    np.testing.assert_allclose(b.rep_points, stretch * a.rep_points, rtol=1e-6, atol=1e-7)
+    for pa, pb in zip(a.parts, b.parts, strict=True):
+        np.testing.assert_allclose(pb, stretch * pa, rtol=1e-6, atol=1e-7)
+
+
 def test_build_is_deterministic_and_sampler_is_seeded():
     spec = _spec("cup", 2, "test")
     a = build_object(spec)

@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from defcorn_env import robot
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.tasks.commands import TEMPLATES
+from defcorn_env.tasks.pick_place import PickPlaceConfig
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # end-effector z pointing down
 
@@ -118,6 +119,9 @@ def test_robot_starts_clear_of_the_scene(env):
         ({"path": np.tile(robot.HOME_QPOS, (2, 1)) + [0, 0, 0, 5.0, 0, 0, 0], "gripper": 0}, "joint 4"),
         ({"path": robot.HOME_QPOS[None], "gripper": 3}, "gripper"),
         ({"path": robot.HOME_QPOS[None]}, "keys"),
+        ({"path": robot.HOME_QPOS, "gripper": 0}, r"path must have shape \(K, 7\).*got \(7,\)"),
+        ({"path": robot.HOME_QPOS[None], "gripper": 0.5}, r"gripper must be the integer 0 \(open\) or 1 \(close\)"),
+        ({"path": [["up"] * 7], "gripper": 0}, "path must be a numeric"),
     ],
 )
 def test_bad_actions_are_clear_errors(env, action, message):
@@ -148,6 +152,39 @@ def test_the_arm_settles_at_each_waypoint_of_a_path(env):
 def test_a_joint_speed_the_servos_cannot_follow_is_rejected():
     with pytest.raises(InvalidSceneError, match="joint_speed"):
         make(joint_speed=1.2)
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("width", 0, r"width must be an integer >= 16, got 0"),
+    ("height", -1, r"height must be an integer >= 16, got -1"),
+    ("height", 15, r"height must be an integer >= 16"),
+    ("width", 64.0, r"width must be an integer >= 16, got 64\.0"),
+    ("width", "64", r"width must be an integer"),
+    ("scene_kind", "kitchen", r"scene_kind must be one of \(None, 'table', 'shelf'\), got 'kitchen'"),
+    ("num_objects", 0, r"num_objects must be an integer \[1, 7\], got 0"),
+    ("num_objects", 8, r"num_objects must be an integer \[1, 7\]"),
+    ("num_objects", 2.5, r"num_objects must be an integer"),
+    ("num_objects", True, r"num_objects must be an integer"),
+    ("num_views", 1, r"num_views must be an integer \[2, 5\], got 1"),
+    ("num_views", 6, r"num_views must be an integer \[2, 5\]"),
+    ("split", "user", r"split must be one of \('train', 'test'\)"),
+    ("template", "place_under", r"template must be one of \(None, 'fetch', 'give'"),
+    ("hand_camera", 1, r"hand_camera must be True or False"),
+    ("max_waypoints", 0, r"max_waypoints must be an integer >= 1"),
+    ("max_actions", -2, r"max_actions must be an integer >= 1"),
+    ("joint_speed", 0.0, r"joint_speed must be a finite number in \(0, "),
+    ("waypoint_seconds", float("nan"), r"waypoint_seconds must be a finite number"),
+    ("lift_height", -0.1, r"lift_height must be a finite number in \(0, inf\]"),
+    ("colour", "red", r"unknown option colour; the options are scene_kind, num_objects, num_views"),
+])
+def test_every_option_is_checked_at_make(option, value, message):
+    with pytest.raises(InvalidSceneError, match=message):
+        gym.make("defcorn/PickPlace-v0", **{option: value})
+
+
+def test_numpy_integer_options_are_accepted():
+    config = PickPlaceConfig(height=np.int64(32), width=np.int32(48), num_objects=np.int64(2), scene_kind="table")
+    assert (config.height, config.width, config.num_objects) == (32, 48, 2)
 
 
 def test_every_template_can_be_requested(env):

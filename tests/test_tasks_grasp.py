@@ -3,6 +3,9 @@ import defcorn_env  # noqa: F401  (first: selects the offscreen GL backend)
 
 import gymnasium as gym
 import numpy as np
+import pytest
+
+from defcorn_env.errors import InvalidActionError, InvalidSceneError
 
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
 from defcorn_env.tasks.reach import Reacher
@@ -12,6 +15,31 @@ DOWN = np.diag([1.0, -1.0, -1.0])
 
 def make(**overrides):
     return gym.make("defcorn/Grasp-v0", num_views=2, height=48, width=48, **overrides).unwrapped
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"width": 0}, r"width must be an integer >= 16, got 0"),
+    ({"height": -1}, r"height must be an integer >= 16, got -1"),
+    ({"num_objects": 9}, r"num_objects must be an integer \[1, 7\], got 9"),
+    ({"scene_kind": "shelves"}, r"scene_kind must be one of"),
+    ({"num_views": 0}, r"num_views must be an integer \[2, 5\]"),
+    ({"lift": 0.5}, r"unknown option lift; the options are"),
+])
+def test_options_are_checked_at_make(options, message):
+    with pytest.raises(InvalidSceneError, match=message):
+        gym.make("defcorn/Grasp-v0", **options)
+
+
+def test_wrong_rank_and_fractional_gripper_actions_are_refused():
+    env = make()
+    env.reset(seed=2)
+    q = env._qpos()[:7]
+    with pytest.raises(InvalidActionError, match=r"path must have shape \(K, 7\).*got \(7,\)"):
+        env.step({"path": q, "gripper": 1})
+    with pytest.raises(InvalidActionError, match=r"gripper must be the integer 0 \(open\) or 1 \(close\), got 0\.5"):
+        env.step({"path": q[None], "gripper": 0.5})
+    assert env._actions_taken == 0
+    env.close()
 
 
 def test_observation_names_and_locates_the_target():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from defcorn_env.errors import InvalidActionError
+from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS, compartments, densify
 from defcorn_env.tasks.reach import robot_contacts
 
@@ -62,11 +62,33 @@ def test_straight_line_hits_the_shelf_and_a_short_path_misses_the_goal(env):
 @pytest.mark.parametrize("action, message", [({"path": np.zeros((3, 6))}, "shape"),
                                              ({"path": np.full((2, 7), np.nan)}, "NaN"),
                                              ({"path": np.full((1, 7), 9.0)}, "limits"),
-                                             ({"path": np.zeros((1, 7)), "gripper": 1}, "key")])
+                                             ({"path": np.zeros((1, 7)), "gripper": 1}, "key"),
+                                             ({"path": np.zeros(7)}, r"shape \(K, 7\).*got \(7,\)"),
+                                             ({"path": [["a"] * 7]}, "path must be a numeric")])
 def test_bad_actions_are_clear_errors(env, action, message):
     env.reset(seed=0)
     with pytest.raises(InvalidActionError, match=message):
         env.step(action)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"width": 0}, r"width must be an integer >= 16, got 0"),
+    ({"height": -1}, r"height must be an integer >= 16, got -1"),
+    ({"height": 32.5}, r"height must be an integer"),
+    ({"num_objects": 0}, r"num_objects must be an integer \[1, 7\], got 0"),
+    ({"num_views": 6}, r"num_views must be an integer \[2, 5\], got 6"),
+    ({"split": "val"}, r"split must be one of \('train', 'test'\), got 'val'"),
+    ({"check_nodes": 1}, r"check_nodes must be an integer >= 2"),
+    ({"max_problem_tries": 0}, r"max_problem_tries must be an integer >= 1"),
+    ({"goal_tolerance": 0.0}, r"goal_tolerance must be a finite number in \(0, inf\]"),
+    ({"clearance": -0.01}, r"clearance must be a finite number in \[0, inf\]"),
+    ({"insert_depth": (0.12, 0.03)}, r"insert_depth\[1\] must be a finite number in \[0\.12, inf\]"),
+    ({"insert_depth": 0.05}, r"insert_depth must be a \(low, high\) pair"),
+    ({"scene_kind": "shelf"}, r"unknown option scene_kind; the options are num_objects, num_views"),
+])
+def test_options_are_checked_at_make(options, message):
+    with pytest.raises(InvalidSceneError, match=message):
+        gym.make("defcorn/MotionPlan-v0", **options)
 
 
 def test_check_env_passes():

@@ -1,5 +1,7 @@
-"""User meshes from a folder: re-basing, categories from file stems, typed errors."""
+"""User meshes from a folder: re-basing, categories from file stems, repairs and their report, typed errors."""
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -58,12 +60,71 @@ def _bad(tmp_path, name, write):
     return folder
 
 
-def test_non_watertight_mesh_is_rejected_by_name(tmp_path):
-    box = trimesh.creation.box([0.1, 0.1, 0.1])
-    box.update_faces(np.arange(len(box.faces)) != 0)
-    folder = _bad(tmp_path, "holey_box.obj", box.export)
-    with pytest.raises(InvalidMeshError, match=r"holey_box\.obj.*not watertight"):
+def _defective_folder(folder):
+    """One file per outcome: sound, a flipped face, a missing triangle, a stray triangle soup, not a mesh."""
+    folder.mkdir()
+    box = trimesh.creation.box([0.1, 0.06, 0.04])
+    box.export(folder / "a_sound.stl")
+    flipped = box.faces.copy()
+    flipped[0] = flipped[0][::-1]
+    trimesh.Trimesh(box.vertices, flipped, process=False).export(folder / "b_flipped.ply")
+    trimesh.Trimesh(box.vertices, box.faces[1:], process=False).export(folder / "c_holey.obj")
+    soup = np.random.default_rng(0).random((12, 3)) * 0.1
+    trimesh.Trimesh(soup, np.arange(12).reshape(4, 3), process=False).export(folder / "d_soup.stl")
+    (folder / "e_text.off").write_text("not a mesh at all")
+    return folder
+
+
+def test_a_non_strict_load_reports_what_was_loaded_repaired_or_skipped(tmp_path):
+    assets = load_mesh_folder(_defective_folder(tmp_path / "meshes"), strict=False)
+    reports = assets.reports
+    assert [(r.path.name, r.status) for r in reports] == [
+        ("a_sound.stl", "loaded"), ("b_flipped.ply", "repaired"), ("c_holey.obj", "repaired"),
+        ("d_soup.stl", "skipped"), ("e_text.off", "skipped")]
+    assert reports[0].repairs == () and reports[0].reason is None
+    assert reports[1].repairs == ("flipped 1 faces to a consistent outward winding",)
+    assert reports[2].repairs == ("filled holes with 1 faces",)
+    assert "d_soup.stl: mesh is not watertight (12 open edges) and cannot be repaired" in reports[3].reason
+    assert "e_text.off" in reports[4].reason and reports[3].repairs == reports[4].repairs == ()
+    assert [a.spec.shape_id for a in assets] == [0, 1, 2]   # the skipped files keep their indices
+    for a in assets:
+        assert a.mesh.is_volume
+        np.testing.assert_allclose(a.mesh.extents, [0.1, 0.06, 0.04], atol=1e-7)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        reports[0].status = "skipped"
+
+
+def test_a_strict_load_raises_on_the_first_bad_file_by_name(tmp_path):
+    folder = _defective_folder(tmp_path / "meshes")
+    with pytest.raises(InvalidMeshError, match=r"d_soup\.stl: mesh is not watertight \(12 open edges\)"):
         load_mesh_folder(folder)
+    (folder / "d_soup.stl").unlink()
+    with pytest.raises(InvalidMeshError, match=r"e_text\.off"):
+        load_mesh_folder(folder, strict=True)
+    (folder / "e_text.off").unlink()
+    assert [r.status for r in load_mesh_folder(folder).reports] == ["loaded", "repaired", "repaired"]
+
+
+def test_a_per_axis_scale_stretches_mesh_parts_and_points(tmp_path):
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    trimesh.creation.box([0.1, 0.06, 0.04]).export(folder / "brick.stl")
+    unit, = load_mesh_folder(folder, cache_dir=tmp_path / "c")
+    stretched, = load_mesh_folder(folder, scale=[1.5, 1, 2], cache_dir=tmp_path / "c")
+    assert stretched.spec.scale == (1.5, 1.0, 2.0)
+    np.testing.assert_allclose(stretched.mesh.extents, [0.15, 0.06, 0.08], atol=1e-9)
+    np.testing.assert_allclose(stretched.centroid, unit.centroid * [1.5, 1, 2], atol=1e-7)
+    np.testing.assert_allclose(stretched.rep_points, unit.rep_points * [1.5, 1, 2], atol=1e-7)
+    for part, unit_part in zip(stretched.parts, unit.parts, strict=True):
+        np.testing.assert_allclose(part, unit_part * [1.5, 1, 2], atol=1e-7)
+    assert np.ptp(np.concatenate(stretched.parts)[:, 0]) > 1.4 * np.ptp(np.concatenate(unit.parts)[:, 0])
+
+
+@pytest.mark.parametrize("scale", [0.0, -1.0, float("nan"), (1.5, 1.0), (1.0, 0.0, 1.0), (1.0, float("inf"), 1.0),
+                                   "big", [[1.0, 1.0, 1.0]]])
+def test_a_bad_scale_is_refused_before_any_file_is_read(tmp_path, scale):
+    with pytest.raises(ValueError, match="scale must be a positive finite number or three of them"):
+        load_mesh_folder(_good_folder(tmp_path / "meshes"), scale=scale)
 
 
 def test_empty_mesh_is_rejected_by_name(tmp_path):

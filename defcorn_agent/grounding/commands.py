@@ -3,12 +3,15 @@
     "Fetch / Give me [obj]"
     "Place / Move [obj1] [left | right | in front | behind | inside | up] of [obj2]"
 
-with the usual variants: any case, articles ("the", "a", "an"), surrounding punctuation, "please",
-the verbs "bring me / get me / hand me / fetch me" and "put", and the relation phrasings "to the
-left of", "on the right side of", "in front of", "in back of", "inside of", "into", "on top of",
-"onto", "above", ... Relations come back under the env's canonical names
+with the usual variants: any case, articles ("the", "a", "an"), surrounding punctuation, a polite
+frame ("please", "could / can / would / will you", a closing "for me" or "please"), the fetch verbs
+"bring me / get me / hand me / pass me / fetch me / pick up / grab", the place verb "put", and the
+relation phrasings "to the left of", "on the right side of", "in front of", "in back of", "inside
+of", "into", "on top of", "onto", "above", ... Relations come back under the env's canonical names
 (``defcorn_env.tasks.commands.RELATIONS``), so every command the env generates parses back to its
-phrases (without the article) and relation.
+phrases (without the article) and relation. Relations outside those six ("next to", "under", ...:
+"next to" is left or right, and the parser does not guess) and two objects where one is expected
+("the mug and the can") raise ``CommandError`` saying so.
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ class UnknownPhraseError(CommandError):
     """An object phrase with words the grounding model does not know (the message lists the known ones)."""
 
 
-_FETCH_VERBS = ("give me", "fetch me", "bring me", "get me", "hand me", "fetch")
+_FETCH_VERBS = ("give me", "fetch me", "bring me", "get me", "hand me", "pass me", "fetch", "pick up", "grab")
 _PLACE_VERBS = ("place", "move", "put")
 RELATION_PHRASES: dict[str, tuple[str, ...]] = {  # keys: the env's RELATIONS
     "left": ("to the left of", "to the left side of", "on the left of", "on the left side of", "left of"),
@@ -34,14 +37,18 @@ RELATION_PHRASES: dict[str, tuple[str, ...]] = {  # keys: the env's RELATIONS
     "inside": ("inside of", "inside", "into", "in"),
     "up": ("on top of", "up of", "up on", "onto", "on to", "atop", "above", "on"),
 }
+UNSUPPORTED_RELATIONS = ("next to", "beside", "besides", "near", "close to", "by", "under", "underneath", "below",
+                         "beneath", "between", "around", "across from", "opposite", "over")
+"""Spatial phrases a place command may use that name none of the six relations (``CommandError``)."""
 _ARTICLES = ("the", "a", "an")
+_CONJUNCTIONS = ("and", "or", "plus", "&")  # an object phrase with one of these names several objects
 
 SUPPORTED_FORMS = (
-    "'Fetch [obj]' or 'Give me [obj]' (also: fetch me, bring me, get me, hand me); "
+    "'Fetch [obj]' or 'Give me [obj]' (also: fetch me, bring me, get me, hand me, pass me, pick up, grab); "
     "'Place [obj1] [relation] [obj2]' or 'Move ...' (also: put) with relation one of "
     + "; ".join(f"{r}: {' / '.join(repr(p) for p in ps)}" for r, ps in RELATION_PHRASES.items())
-    + ". Case, articles, 'please' and end punctuation are free;"
-    " e.g. 'Place the red mug to the left of the bowl.'"
+    + ". One object each. Case, articles, 'please', 'could you' / 'can you', a closing 'for me' and"
+    " punctuation are free; e.g. 'Place the red mug to the left of the bowl.', 'Could you hand me the blue bottle?'"
 )
 
 
@@ -54,7 +61,8 @@ _RELATION_OF = {p: r for r, ps in RELATION_PHRASES.items() for p in ps}
 _FETCH = re.compile(rf"(?:{_alternation(_FETCH_VERBS)})(?: (?P<target>.*))?")
 _PLACE = re.compile(rf"(?:{_alternation(_PLACE_VERBS)})(?: (?P<rest>.*))?")
 _RELATION = re.compile(rf"(?<!\S)(?:{_alternation(_RELATION_OF)})(?!\S)")
-_POLITE = re.compile(r"(?:please )?(?P<body>.*?)(?: please)?")
+_UNSUPPORTED_RELATION = re.compile(rf"(?<!\S)(?:{_alternation(UNSUPPORTED_RELATIONS)})(?!\S)")
+_POLITE = re.compile(r"(?:please )?(?:(?:could|can|would|will) you )?(?:please )?(?P<body>.*?)(?: for me)?(?: please)?")
 
 
 @dataclass(frozen=True)
@@ -80,11 +88,14 @@ def _fail(text: str, reason: str) -> CommandError:
 
 
 def _object_phrase(text: str, words: str, role: str) -> str:
+    """``words`` without leading articles; CommandError if they name no object or more than one."""
     tokens = words.split()
     while tokens and tokens[0] in _ARTICLES:
         tokens = tokens[1:]
     if not tokens:
         raise _fail(text, f"no {role} object named")
+    if set(tokens) & set(_CONJUNCTIONS + _ARTICLES):
+        raise _fail(text, f"one {role} object is expected, {' '.join(tokens)!r} names more than one")
     return " ".join(tokens)
 
 
@@ -93,21 +104,26 @@ def parse_command(text: str) -> ParsedCommand:
     if not isinstance(text, str):
         raise CommandError(f"a command must be a string, got {type(text).__name__}. Supported forms: {SUPPORTED_FORMS}")
     cleaned = " ".join(re.sub(r"[.!?,;:\"]+", " ", text.lower()).split())   # single spaces from here on
+    if not cleaned:
+        raise _fail(text, "empty command")
     body = _POLITE.fullmatch(cleaned).group("body")
     if match := _FETCH.fullmatch(body):
-        target = _object_phrase(text, match.group("target") or "", "target")
-        if _RELATION.search(target):
+        words = match.group("target") or ""
+        if _RELATION.search(words) or _UNSUPPORTED_RELATION.search(words):
             raise _fail(text, "a fetch command names one object and no relation")
-        return ParsedCommand(text, target)
+        return ParsedCommand(text, _object_phrase(text, words, "target"))
     if match := _PLACE.fullmatch(body):
         rest = match.group("rest") or ""
+        if unsupported := _UNSUPPORTED_RELATION.search(rest):
+            raise _fail(text, f"{unsupported.group()!r} is not a supported relation; the six supported ones are "
+                        + ", ".join(f"{r} ({ps[0]!r})" for r, ps in RELATION_PHRASES.items()))
         relation = _RELATION.search(rest)
         if relation is None:
             raise _fail(text, "no spatial relation between the two objects" if rest else "no target object named")
+        if _RELATION.search(rest, relation.end()):
+            raise _fail(text, "a place command has exactly one relation")
         target = _object_phrase(text, rest[:relation.start()], "target")
         goal = _object_phrase(text, rest[relation.end():], "goal")
-        if _RELATION.search(goal):
-            raise _fail(text, "a place command has exactly one relation")
         return ParsedCommand(text, target, goal, _RELATION_OF[relation.group()])
     raise _fail(text, "it starts with none of the supported verbs")
 

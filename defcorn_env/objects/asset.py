@@ -87,11 +87,12 @@ def build_object(spec: ObjectSpec, cache_dir: Path | None = None) -> ObjectAsset
     """Realise ``spec`` (deterministic; memoised per process). ``cache_dir`` overrides the
     writable decomposition cache (default ``paths.cache_dir("coacd")``).
 
-    Scaling is uniform, so centroids and representative points scale with the mesh: only the
-    unit-scale geometry of each shape is computed (once per process)."""
+    Scaling (one factor, or one per axis) is linear, so convex parts stay convex and centroids and
+    representative points scale with the mesh: only the unit-scale geometry of each shape is
+    computed (once per process)."""
     canonical, unit_parts, centroid, rep_points = _unit_geometry(
         spec.category, spec.shape_id, spec.split, spec.mesh_path, cache_dir)
-    scale = np.float32(spec.scale)
+    scale = np.asarray(spec.scale, np.float32)  # () or (3,): broadcasts over points (..., 3)
     mesh = canonical.copy()
     mesh.apply_scale(spec.scale)
     return ObjectAsset(

@@ -1,36 +1,52 @@
 """Reading a user's own meshes (OBJ/STL/GLB/...) into the canonical object frame."""
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
-import numpy as np
 import trimesh
 
 from ..errors import InvalidMeshError
+from .repair import repair_mesh
 from .spec import CATEGORIES, USER_CATEGORY
 
 MESH_SUFFIXES = (".obj", ".stl", ".glb", ".gltf", ".ply", ".off")
 
 
 def load_user_mesh(path: Path) -> trimesh.Trimesh:
-    """Read ``path`` (scenes concatenated) and re-base it: xy bounding-box centre on the z axis,
-    lowest point on z = 0, file units kept. Raises ``InvalidMeshError`` naming the file."""
+    """Read ``path`` (scenes concatenated), repair it (``repair.repair_mesh``) and re-base it: xy
+    bounding-box centre on the z axis, lowest point on z = 0, file units kept. Raises
+    ``InvalidMeshError`` naming the file."""
+    return read_user_mesh(path)[0]
+
+
+def read_user_mesh(path: Path) -> tuple[trimesh.Trimesh, tuple[str, ...]]:
+    """``load_user_mesh``'s mesh (a copy, free to modify) and the repairs it needed, in words.
+
+    Memoised per file version (path, modification time, size), so a folder's report and the
+    object built from the file read and repair it once."""
     try:
-        loaded = trimesh.load(str(path), force="mesh")
+        stat = Path(path).stat()
+    except OSError as e:
+        raise InvalidMeshError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
+    mesh, repairs = _read_repaired(str(path), stat.st_mtime_ns, stat.st_size)
+    return mesh.copy(), repairs
+
+
+@functools.lru_cache(maxsize=64)
+def _read_repaired(path: str, mtime_ns: int, size: int) -> tuple[trimesh.Trimesh, tuple[str, ...]]:
+    """The repaired, re-based mesh of one file version (keep it unmodified: it is shared)."""
+    try:
+        loaded = trimesh.load(path, force="mesh")
     except Exception as e:  # trimesh raises many types for unreadable files
         raise InvalidMeshError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InvalidMeshError(f"{path}: mesh is empty")
-    mesh = loaded
-    mesh.merge_vertices()
-    if not mesh.is_watertight:
-        raise InvalidMeshError(f"{path}: mesh is not watertight")
-    if mesh.volume < 0:
-        mesh.invert()
+    mesh, repairs = repair_mesh(loaded, path)
     lo, hi = mesh.bounds
     mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-    return mesh
+    return mesh, repairs
 
 
 def category_from_stem(stem: str) -> str:

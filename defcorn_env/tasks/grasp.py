@@ -9,11 +9,10 @@ Actions are the pick-and-place ones: a joint path and a gripper command (e.g. re
 """
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 from gymnasium import spaces
 
+from defcorn_env.tasks.options import configure
 from defcorn_env.tasks.pick_place import PickPlaceConfig, PickPlaceEnv, object_placements
 
 OBS_TARGET_POSITION = "target_position"
@@ -28,7 +27,7 @@ class GraspEnv(PickPlaceEnv):
     """Tabletop grasping: lift the named target 50 cm and hold it."""
 
     def __init__(self, config: PickPlaceConfig | None = None, render_mode: str | None = None, **overrides):
-        super().__init__(replace(config or default_config(), **overrides), render_mode=render_mode)
+        super().__init__(configure(config or default_config(), overrides), render_mode=render_mode)
         self.observation_space = spaces.Dict({
             **self.observation_space.spaces,
             OBS_TARGET_POSITION: spaces.Box(-np.inf, np.inf, (3,), np.float32),

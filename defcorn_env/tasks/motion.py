@@ -10,7 +10,7 @@ the deepest penetration and the nodes in self-collision (reported, not part of s
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gymnasium as gym
 import mujoco
@@ -20,9 +20,10 @@ from gymnasium import spaces
 from defcorn_env import conventions as C
 from defcorn_env import robot
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
-from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, SceneRenderer
+from defcorn_env.render import SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.actions import validate_arm_path
+from defcorn_env.tasks.options import check_images, check_int, check_objects, check_range, check_real, configure
 from defcorn_env.tasks.reach import Reacher, forward_rotation, robot_contacts
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
@@ -37,9 +38,9 @@ class MotionPlanConfig:
     """Settings of the motion-planning task (lengths in metres, angles in radians)."""
 
     num_objects: int | None = None  # 1-7 on the boards, or None to draw it
-    num_views: int = 3
-    height: int = 128
-    width: int = 128
+    num_views: int = 3  # fixed cameras, 2-5
+    height: int = 128  # pixels, >= 16
+    width: int = 128  # pixels, >= 16
     split: str = "test"  # novel shapes, as the paper evaluates
     check_nodes: int = 200
     goal_tolerance: float = 1e-2  # max |joint error| of the path's last waypoint
@@ -48,10 +49,14 @@ class MotionPlanConfig:
     max_problem_tries: int = 60
 
     def __post_init__(self):
-        if not MIN_VIEWS <= self.num_views <= MAX_VIEWS:
-            raise InvalidSceneError(f"num_views must be in [{MIN_VIEWS}, {MAX_VIEWS}], got {self.num_views}")
-        if self.check_nodes < 2:
-            raise InvalidSceneError(f"check_nodes must be >= 2, got {self.check_nodes}")
+        """Every option checked (InvalidSceneError naming it), so a bad one fails at ``gym.make``."""
+        check_objects(self.num_objects, self.split)
+        check_images(self.height, self.width, self.num_views)
+        check_int("check_nodes", self.check_nodes, 2)
+        check_int("max_problem_tries", self.max_problem_tries, 1)
+        check_real("goal_tolerance", self.goal_tolerance)
+        check_real("clearance", self.clearance, low_open=False)
+        check_range("insert_depth", self.insert_depth)
 
 
 def default_config() -> MotionPlanConfig:
@@ -107,7 +112,7 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, config: MotionPlanConfig | None = None, render_mode: str | None = None, **overrides):
-        self.config = replace(config or default_config(), **overrides)
+        self.config = configure(config or default_config(), overrides)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode

@@ -10,7 +10,7 @@ and data generation. ``reset(options={"command": Command})`` replaces the sample
 from __future__ import annotations
 
 import string
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gymnasium as gym
 import mujoco
@@ -20,11 +20,14 @@ from gymnasium import spaces
 from defcorn_env import conventions as C
 from defcorn_env import robot
 from defcorn_env.errors import InvalidActionError, InvalidSceneError
-from defcorn_env.render import MAX_VIEWS, MIN_VIEWS, RenderedViews, SceneRenderer
+from defcorn_env.render import RenderedViews, SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
-from defcorn_env.tasks.actions import validate_arm_path
-from defcorn_env.tasks.commands import Command, sample_command
+from defcorn_env.tasks.actions import GRIPPER_SPACE, validate_arm_path, validate_gripper
+from defcorn_env.tasks.commands import TEMPLATES, Command, sample_command
 from defcorn_env.tasks.motion import MAX_BOXES, box_array
+from defcorn_env.tasks.options import (
+    check_choice, check_flag, check_images, check_int, check_objects, check_real, check_scene_kind, configure,
+)
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
@@ -42,8 +45,8 @@ class PickPlaceConfig:
     num_objects: int | None = None  # 1-7, or None to draw it
     num_views: int = 3  # fixed cameras, 2-5
     hand_camera: bool = False  # append the hand camera as the last view
-    height: int = 128
-    width: int = 128
+    height: int = 128  # pixels, >= 16
+    width: int = 128  # pixels, >= 16
     split: str = "train"  # object shapes: "train" or "test" (novel shapes)
     template: str | None = None  # force one command template, e.g. "place_left"
     max_waypoints: int = 64
@@ -55,11 +58,18 @@ class PickPlaceConfig:
     lift_height: float = 0.10  # fetch / give: lift the target this much while holding it
 
     def __post_init__(self):
-        if not MIN_VIEWS <= self.num_views <= MAX_VIEWS:
-            raise InvalidSceneError(f"num_views must be in [{MIN_VIEWS}, {MAX_VIEWS}], got {self.num_views}")
-        if not 0 < self.joint_speed <= robot.arm_max_speed():
-            raise InvalidSceneError(f"joint_speed must be in (0, {robot.arm_max_speed():.2f}] rad/s (what the arm's "
-                                    f"servos can follow), got {self.joint_speed}")
+        """Every option checked (InvalidSceneError naming it), so a bad one fails at ``gym.make``."""
+        check_scene_kind(self.scene_kind)
+        check_objects(self.num_objects, self.split)
+        check_images(self.height, self.width, self.num_views)
+        check_flag("hand_camera", self.hand_camera)
+        check_choice("template", self.template, (None, *TEMPLATES))
+        check_int("max_waypoints", self.max_waypoints, 1)
+        check_int("max_actions", self.max_actions, 1)
+        # the servos follow at most robot.arm_max_speed() rad/s
+        check_real("joint_speed", self.joint_speed, 0.0, robot.arm_max_speed())
+        for name in ("waypoint_tolerance", "waypoint_seconds", "gripper_seconds", "lift_height"):
+            check_real(name, getattr(self, name))
 
     @property
     def total_views(self) -> int:
@@ -84,7 +94,7 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, config: PickPlaceConfig | None = None, render_mode: str | None = None, **overrides):
-        self.config = replace(config or default_config(), **overrides)
+        self.config = configure(config or default_config(), overrides)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -105,7 +115,7 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
                 np.tile(arm_range[:, 1], (cfg.max_waypoints, 1)).astype(np.float32),
                 dtype=np.float32,
             ),
-            "gripper": spaces.Discrete(2),  # 0 = open, 1 = close
+            "gripper": GRIPPER_SPACE,  # 0 = open, 1 = close
         })
         self._arm_range = arm_range
         self.scene: SceneSpec | None = None
@@ -217,10 +227,7 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
         if not isinstance(action, dict) or set(action) != {"path", "gripper"}:
             raise InvalidActionError("action must be a dict with keys 'path' (K, 7) and 'gripper' (0 open, 1 close)")
         path = validate_arm_path(action["path"], self._arm_range, self.config.max_waypoints)
-        gripper = int(np.asarray(action["gripper"]).item())
-        if gripper not in (0, 1):
-            raise InvalidActionError(f"gripper must be 0 (open) or 1 (close), got {action['gripper']!r}")
-        return path, bool(gripper)
+        return path, validate_gripper(action["gripper"])
 
     def _follow(self, path: np.ndarray) -> None:
         """Ramp the arm's servo targets along the path (K, 7) at ``joint_speed``, settling at each waypoint.
