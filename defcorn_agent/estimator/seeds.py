@@ -16,15 +16,13 @@ at most ``slots`` objects compiles once.
 """
 from __future__ import annotations
 
-import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from defcorn_agent.estimator.hull import HullObject
 from defcorn_agent.oricorn.config import OricornConfig
-from defcorn_agent.oricorn.model import encode_batch
+from defcorn_agent.oricorn.model import encode_batch_jit
 from defcorn_agent.oricorn.state import ObjectState
 
 REP_CLUSTERS = 8
@@ -68,11 +66,6 @@ def surface_samples(obj: HullObject, voxel: float, count: int, rng: np.random.Ge
     return (obj.points[voxels[pick]] + voxel * offset).astype(np.float32)
 
 
-@functools.partial(jax.jit, static_argnames="config")
-def _encode(params, config: OricornConfig, points, centroids, rep_points):
-    return encode_batch(params, points, centroids, rep_points, config)
-
-
 def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel: float, slots: int,
                 num_points: int = 512, seed: int = 0, shrink: float = 0.0, centre_offset=(0.0, 0.0, 0.0),
                 fits: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] | None = None
@@ -104,7 +97,7 @@ def seed_states(params, config: OricornConfig, objects: list[HullObject], voxel:
         clouds[count:], centroids[count:], reps[count:] = clouds[count - 1], centroids[count - 1], reps[count - 1]
     if not count:  # a dummy unit cloud, masked out
         clouds[:] = rng.normal(size=(1, num_points, 3)) * 0.02
-    states = _encode(params, config, jnp.asarray(clouds), jnp.asarray(centroids), jnp.asarray(reps))
+    states = encode_batch_jit(params, jnp.asarray(clouds), jnp.asarray(centroids), jnp.asarray(reps), config)
     mask = np.arange(slots) < count
     volume = np.array([len(o.points) for o in objects] + [0] * (slots - count), np.float32) * voxel ** 3
     return states, mask, -np.expm1(-volume / CONFIDENCE_VOLUME)

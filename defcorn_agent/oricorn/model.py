@@ -293,6 +293,10 @@ def encode_batch(params, points, centroids, rep_points, config=None) -> ObjectSt
     return jax.vmap(lambda x, c, p: encode(params, x, c, p, config))(points, centroids, rep_points)
 
 
+encode_batch_jit = jax.jit(encode_batch, static_argnames="config")
+"""``encode_batch`` compiled once per input shape and config (``config`` static), for use outside a jit."""
+
+
 def pairwise_collision(params, states_a: ObjectState, states_b: ObjectState, config=None) -> jax.Array:
     """f_col for every pair of two state sets with leading axes (N,) and (M,) -> (N, M) logits."""
     col = lambda a, b: collision(params, a, b, config)

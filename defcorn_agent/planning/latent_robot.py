@@ -18,7 +18,7 @@ from flax import struct
 
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.equivariant import EXACT
-from defcorn_agent.oricorn.model import encode_batch
+from defcorn_agent.oricorn.model import encode_batch_jit
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.errors import PlanningInputError
 from defcorn_env import robot
@@ -232,7 +232,7 @@ def encode_padded(params, config: OricornConfig, points, centroids, rep_points) 
     k = len(points)
     size = max(ENCODE_BATCH, -(-k // ENCODE_BATCH) * ENCODE_BATCH)
     pad = lambda x: jnp.concatenate([jnp.asarray(x), jnp.repeat(jnp.asarray(x)[-1:], size - k, 0)])  # noqa: E731
-    states = encode_batch(params, pad(points), pad(centroids), pad(rep_points), config)
+    states = encode_batch_jit(params, pad(points), pad(centroids), pad(rep_points), config)
     return jax.tree.map(lambda x: x[:k], states)
 
 
