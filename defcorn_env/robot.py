@@ -28,6 +28,15 @@ EE_SITE = "end_effector"
 HAND_CAMERA = "hand_camera"
 FINGER_OPEN = 0.04
 """Finger joint position (m) of a fully open gripper; 0 is closed."""
+GRASP_FORCE = 70.0
+"""Force (N) each finger's servo presses with on a grasped object: the Franka Hand's continuous grasping
+force (its datasheet: 70 N continuous, 140 N at most). The shipped servos (kp 500 N/m towards 0) pressed with
+kp times the finger's opening, 10-17 N on a 4-7 cm object, less as it slid into a narrower part."""
+FINGER_KP = 5000.0
+"""N/m of the finger servos: they saturate at GRASP_FORCE on any object wider than 2 x 14 mm."""
+FINGER_DAMPING = 350.0
+"""N s/m of the finger joints: the fingers close at most GRASP_FORCE / FINGER_DAMPING = 0.2 m/s, as the
+shipped servos did from fully open (20 N over 100 N s/m)."""
 HOME_QPOS = np.array([0.0, -0.689, 0.0, -1.996, 0.0, -0.263, 0.786], dtype=np.float64)
 """A tucked arm configuration clear of tables and shelves: gripper pointing straight down,
 end-effector 0.30 m ahead of and 0.60 m above the base (found with mink, see tests/test_robot.py)."""
@@ -79,11 +88,17 @@ def panda_spec() -> mujoco.MjSpec:
     """A fresh, editable MjSpec of the Panda with its base at the world origin.
 
     Every link is gravity-compensated (``gravcomp = 1``), as a real Panda's controller does, so
-    that the position actuators track joint targets without sagging.
+    that the position actuators track joint targets without sagging. The finger servos grasp with the real
+    hand's continuous force (GRASP_FORCE, FINGER_KP, FINGER_DAMPING).
     """
     spec = mujoco.MjSpec.from_string(panda_mjcf())
     for body in spec.bodies:
         body.gravcomp = 1.0
+    for actuator, joint in zip(FINGER_ACTUATORS, FINGER_JOINTS):
+        servo = spec.actuator(actuator)
+        servo.gainprm[0], servo.biasprm[1] = FINGER_KP, -FINGER_KP
+        servo.forcerange = [-GRASP_FORCE, GRASP_FORCE]
+        spec.joint(joint).damping = [FINGER_DAMPING, 0.0, 0.0]
     return spec
 
 
