@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from defcorn_agent.grip_trace import GripTrace, traced
 from defcorn_env.errors import InfeasibleCommandError
 from defcorn_env.tasks.commands import RELATIONS, TEMPLATES
 
@@ -88,10 +89,13 @@ class EpisodeStart:
 
 @dataclass(frozen=True)
 class Outcome:
-    """The executed plan: success, and whether the fingers held the target after each action."""
+    """The executed plan: success, whether the fingers held the target after each action, and each action's
+    :meth:`GripTrace.summary <defcorn_agent.grip_trace.GripTrace.summary>` (grip force, hand acceleration,
+    slip in the hand)."""
 
     success: bool
     held: tuple[bool, ...]
+    traces: tuple[dict, ...] = ()
 
 
 class EpisodeEnv(gym.Wrapper):
@@ -128,14 +132,18 @@ class EpisodeEnv(gym.Wrapper):
     def step(self, actions):
         if not self._active:
             return self._obs, 0.0, False, False, {"outcome": None}
-        self._active, success, held = False, False, []
+        self._active, success, held, traces = False, False, [], []
+        env = self.env.unwrapped
         for action in actions:
-            self._obs, _, terminated, truncated, info = self.env.step(action)
+            with traced(GripTrace(env.model, env.object_body(env.command.target_index))) as trace:
+                self._obs, _, terminated, truncated, info = self.env.step(action)
             success = bool(info["success"])
             held.append(bool(info["held"]))
+            traces.append(trace.summary())
             if terminated or truncated:
                 break
-        return self._obs, float(success), success, not success, {"outcome": Outcome(success, tuple(held))}
+        outcome = Outcome(success, tuple(held), tuple(traces))
+        return self._obs, float(success), success, not success, {"outcome": outcome}
 
 
 def make_episode_env(**kwargs) -> EpisodeEnv:
@@ -181,7 +189,26 @@ def episode_row(start: EpisodeStart, plan: Plan, outcome: Outcome, execution_s: 
     return {"seed": start.seed, "template": command["template"], "relation": command["relation"],
             "command": command["text"], "success": outcome.success, "failure": failure,
             "times_s": {k: round(v, 3) for k, v in plan.times.items()}, "plan_s": round(plan.total_seconds, 3),
-            "execution_s": round(execution_s, 3) if plan.ok else None}
+            "execution_s": round(execution_s, 3) if plan.ok else None, **plan_evidence(start, plan),
+            "held": list(outcome.held), "actions": list(outcome.traces)}
+
+
+def plan_evidence(start: EpisodeStart, plan: Plan) -> dict:
+    """What the plan chose, against the truth: the grounded target and goal slots (with oracle states, slot
+    k is object k), the grasp's score and its contacts' midpoint offset (m) from the target's true centroid."""
+    out = {"target_index": start.command["target_index"], "goal_index": start.command["goal_index"]}
+    if plan.target_slots is not None:
+        out["grounded_target"] = int(plan.target_slots[0])
+    if plan.goal_slots is not None:
+        out["grounded_goal"] = int(plan.goal_slots[0])
+    if plan.grasp is not None:
+        from defcorn_agent.planning.scene import true_objects
+
+        centroid = true_objects(start.object_specs, start.object_poses).centroids[start.command["target_index"]]
+        out["grasp"] = {"score": round(plan.grasp.score, 3),
+                        "offset_m": round(float(np.linalg.norm(plan.grasp.contacts.mean(0) - centroid)), 4),
+                        "height_above_centroid_m": round(float(plan.grasp.contacts.mean(0)[2] - centroid[2]), 4)}
+    return out
 
 
 def _rate(rows: list[dict]) -> dict:

@@ -61,6 +61,8 @@ def test_oracle_episodes_on_two_workers(small_agent_config):
     assert result["perception"] == "oracle" and result["paper"]["success"] == 0.75
     for r in rows:
         assert r["success"] == (r["failure"] is None) and r["command"].startswith(("Fetch", "Give me"))
+        assert len(r["actions"]) == len(r["held"]) and [a["held_end"] for a in r["actions"]] == r["held"]
+        assert r["target_index"] == r["grounded_target"]  # oracle states: slot k is object k
     table = markdown(result, TABLES["pickplace"])
     assert f"| success, all commands (paper: real robot) | {result['successes']} / 2 " in table
     assert "| success, fetch | " in table and "| grounding (s, median; paper: GPU) | " in table

@@ -171,6 +171,17 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
         resting = not held and self._object_speed(cmd.target_index) < 0.05
         return resting and relation_holds(cmd.relation, now[cmd.target_index], now[cmd.goal_index], FORWARD)
 
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The current scene's MuJoCo model (after ``reset``); ``self.data`` is its state."""
+        if self._built is None:
+            raise RuntimeError("call reset() before reading the model")
+        return self._built.model
+
+    def object_body(self, index: int) -> int:
+        """Body id in ``model`` of object ``index`` (the order of ``info["object_specs"]``)."""
+        return int(self._built.object_bodies[index])
+
     def is_held(self, index: int) -> bool:
         """True when both fingers touch object ``index``."""
         model, data = self._built.model, self.data
