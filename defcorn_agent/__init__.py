@@ -4,3 +4,6 @@
 ``defcorn-demo`` (``defcorn_agent.demo``) runs one episode with a report. The package imports the env's
 public conventions (``defcorn_env.conventions``, task constants) and nothing private.
 """
+from defcorn_agent.errors import DefcornAgentError
+
+__all__ = ["DefcornAgentError"]

@@ -18,10 +18,12 @@ from typing import Any
 
 from flax import serialization
 
+from defcorn_agent.errors import DefcornAgentError
+
 STATE_NAME, META_NAME = "state.msgpack", "meta.json"
 
 
-class CheckpointError(Exception):
+class CheckpointError(DefcornAgentError):
     """A checkpoint is missing, incomplete or corrupted, or does not fit the model asked for."""
 
 

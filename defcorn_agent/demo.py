@@ -35,6 +35,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # XLA's C++ log lines (cache
 import defcorn_env  # noqa: E402,F401  (MUJOCO_GL before mujoco)
 import numpy as np  # noqa: E402
 
+from defcorn_agent.errors import DefcornAgentError  # noqa: E402
+
 if TYPE_CHECKING:
     from defcorn_agent.agent import AgentConfig
 
@@ -43,7 +45,7 @@ REPORT_SIZE = (240, 320)  # H, W of the report's renders
 STEPS = ("models", "scene", "estimation", "grounding", "grasp", "placement", "motion", "execution", "report")
 
 
-class DemoError(ValueError):
+class DemoError(DefcornAgentError, ValueError):
     """Demo options that do not fit the scene (e.g. a command naming objects it does not hold)."""
 
 

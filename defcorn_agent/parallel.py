@@ -22,13 +22,15 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from defcorn_agent.errors import DefcornAgentError
+
 DATA_AXIS = "data"
 #: Environment variables read by ``initialize_distributed`` when its arguments are None.
 ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID = (
     "DEFCORN_COORDINATOR", "DEFCORN_NUM_PROCESSES", "DEFCORN_PROCESS_ID")
 
 
-class ParallelError(ValueError):
+class ParallelError(DefcornAgentError, ValueError):
     """A batch does not split evenly over the devices or processes, or the distributed settings are wrong."""
 
 

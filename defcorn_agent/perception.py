@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_agent.estimator.config import EstimatorInputError
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.state import ObjectState
@@ -43,7 +44,7 @@ METHODS = ("hull", "def", "hull+def")
 SOURCES = METHODS + ("oracle",)
 
 
-class EstimatorWeightsError(FileNotFoundError):
+class EstimatorWeightsError(DefcornAgentError, FileNotFoundError):
     """The estimator weights folder is missing or unreadable (the message says how to run without it)."""
 
 

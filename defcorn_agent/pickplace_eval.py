@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from defcorn_agent.errors import DefcornAgentError
 import defcorn_env  # noqa: F401  (registers the envs; MUJOCO_GL before mujoco)
 import gymnasium as gym
 import numpy as np
@@ -38,7 +39,7 @@ PAPER = {"episodes": 20, "successes": 15, "success": 0.75}
 SCENES = ("table", "shelf")
 
 
-class PickPlaceEvalError(ValueError):
+class PickPlaceEvalError(DefcornAgentError, ValueError):
     """Evaluation settings that cannot run (no episode, no worker, an unknown template or scene)."""
 
 

@@ -16,6 +16,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.config import default_config as oricorn_default_config
 from defcorn_agent.oricorn.config import small_config as oricorn_small_config
@@ -34,7 +35,7 @@ target exp(−dist(slot, its nearest true object) / τ), matched or not (a dupli
 confident too, so inference removes duplicates by ``diffusion.suppress_duplicates``)."""
 
 
-class EstimatorInputError(ValueError):
+class EstimatorInputError(DefcornAgentError, ValueError):
     """Images or cameras given to the estimator are malformed (shapes, dtypes, counts, NaN/inf)."""
 
 

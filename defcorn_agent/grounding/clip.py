@@ -48,6 +48,7 @@ try:
 except ImportError as err:  # pragma: no cover - depends on the install
     raise ImportError("defcorn_agent.grounding.clip needs open-clip-torch: pip install -e '.[clip]'") from err
 
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_env.paths import ASSETS_DIR
 
 MODEL_NAME = "defcorn-vit-96"
@@ -61,7 +62,7 @@ PREPROCESS_CFG = {"mean": list(open_clip.OPENAI_DATASET_MEAN), "std": list(open_
 open_clip.add_model_config(CONFIG_DIR)
 
 
-class ClipError(Exception):
+class ClipError(DefcornAgentError):
     """Base class of the errors this module raises on purpose."""
 
 

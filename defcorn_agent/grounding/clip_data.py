@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_env.datagen.scenes import SceneDataConfig, generate_scene_record, shard_seeds
 from defcorn_env.errors import InvalidSceneError
 from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
@@ -46,7 +47,7 @@ TEMPLATES = ("a photo of {a}.", "a photo of the {}.", "a rendering of {a}.", "a 
 KEYS = ("crops", "crop_labels", "views", "view_masks", "view_labels")
 
 
-class ClipDataError(ValueError):
+class ClipDataError(DefcornAgentError, ValueError):
     """A CLIP dataset file is missing or lacks arrays."""
 
 

@@ -18,8 +18,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from defcorn_agent.errors import DefcornAgentError
 
-class CommandError(ValueError):
+
+class CommandError(DefcornAgentError, ValueError):
     """A command that matches none of the supported forms (the message lists them)."""
 
 

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_agent.estimator.render import Render, camera_rays, instance_map, pool_masks, render_masks
 from defcorn_agent.grounding.commands import ParsedCommand, parse_command
 from defcorn_agent.oricorn.config import OricornConfig
@@ -32,7 +33,7 @@ OccFn = Callable[[ObjectState, jax.Array], jax.Array]
 METHODS = ("ray", "occ")
 
 
-class GroundingError(ValueError):
+class GroundingError(DefcornAgentError, ValueError):
     """Inputs of a grounding call that do not fit together (views, sizes, feature widths)."""
 
 

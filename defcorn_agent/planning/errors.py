@@ -1,7 +1,8 @@
 """Typed exceptions raised by the planners on bad input or when no plan exists."""
+from defcorn_agent.errors import DefcornAgentError
 
 
-class PlanningError(Exception):
+class PlanningError(DefcornAgentError):
     """Base class of every error defcorn_agent.planning raises on purpose."""
 
 

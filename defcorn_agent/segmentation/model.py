@@ -28,12 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from defcorn_agent.checkpoint import CheckpointError, load_meta, restore_params
+from defcorn_agent.errors import DefcornAgentError
 from defcorn_env.paths import ASSETS_DIR
 
 SHIPPED_WEIGHTS = ASSETS_DIR / "segmentation"
 
 
-class SegmentationInputError(ValueError):
+class SegmentationInputError(DefcornAgentError, ValueError):
     """The rgb given to the segmenter is malformed (ndim, dtype, channels, or a size not a multiple of the factor)."""
 
 
