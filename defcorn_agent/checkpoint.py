@@ -6,12 +6,17 @@
 
 `save` writes both files under temporary names and renames them, so a run killed while saving
 leaves the previous checkpoint readable.
+
+A weights folder (``export_params``) is the same format holding the ``params`` alone; it may hold the
+optimiser state beside them in ``optimizer/`` (a checkpoint of {"step", "opt_state"} whose meta records
+the sha256 of the params it belongs to), from which a later run resumes (``restore_optimizer``).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,6 +26,7 @@ from flax import serialization
 from defcorn_agent.errors import DefcornAgentError
 
 STATE_NAME, META_NAME = "state.msgpack", "meta.json"
+OPTIMIZER_DIR = "optimizer"  # in a weights folder: the optimiser state the params were left with
 
 
 class CheckpointError(DefcornAgentError):
@@ -83,12 +89,37 @@ def _check_shapes(template: Any, restored: Any, folder: Path) -> None:
                                   f"{jax.tree_util.keystr(path)} has shape {np.shape(got)}, expected {np.shape(want)}")
 
 
-def export_params(checkpoint: str | Path, out: str | Path, template_state: Any) -> Path:
+def export_params(checkpoint: str | Path, out: str | Path, template_state: Any, optimizer: bool = False) -> Path:
     """Write the ``params`` of a training checkpoint (a flax TrainState like ``template_state``) as a
-    weights folder: the same format, with the checkpoint's config, step and extra metadata."""
+    weights folder: the same format, with the checkpoint's config, step and extra metadata.
+
+    ``optimizer``: also write the state's ``opt_state`` and ``step`` to ``out/optimizer`` (otherwise an
+    ``optimizer/`` left there by an earlier export is removed: it would not belong to these params).
+    """
     state, meta = restore(checkpoint, template_state)
     extra = {k: v for k, v in meta.items() if k not in ("config", "step", "sha256")}
-    return save(out, state.params, meta["config"], meta["step"], **extra)
+    out = save(out, state.params, meta["config"], meta["step"], **extra)
+    if optimizer:
+        save(out / OPTIMIZER_DIR, {"step": state.step, "opt_state": state.opt_state}, meta["config"], meta["step"],
+             params_sha256=load_meta(out)["sha256"])
+    else:
+        shutil.rmtree(out / OPTIMIZER_DIR, ignore_errors=True)
+    return out
+
+
+def restore_optimizer(weights: str | Path, state: Any) -> Any:
+    """``state`` (a flax TrainState holding the params of the weights folder ``weights``) with the optimiser
+    state and step count stored beside those params (``export_params(..., optimizer=True)``).
+
+    Raises CheckpointError when the folder has none, when it belongs to other params (sha256), or when it
+    does not fit ``state``'s optimiser (another optimiser, or another set of trained parameters).
+    """
+    folder = Path(weights) / OPTIMIZER_DIR
+    stored = load_meta(folder)
+    if stored.get("params_sha256") != load_meta(weights).get("sha256"):
+        raise CheckpointError(f"{folder} belongs to other params than those of {weights} (sha256)")
+    restored, _ = restore(folder, {"step": state.step, "opt_state": state.opt_state})
+    return state.replace(step=restored["step"], opt_state=restored["opt_state"])
 
 
 def init_record(folder: str | Path, meta: dict[str, Any]) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """`defcorn-train` and `defcorn-eval`: train and evaluate the agent's learned components.
 
     defcorn-train oricorn --workdir runs/oricorn --minutes 8       # resumes from runs/oricorn/checkpoint
-    defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn
+    defcorn-train oricorn --workdir runs/oricorn --export assets/oricorn   # + optimizer/ and training_log.json
+    defcorn-train oricorn --workdir runs/tuned --init-weights assets/oricorn --freeze-encoder --minutes 7
     defcorn-train estimator --workdir runs/def --data data/scenes --oricorn-weights assets/oricorn --minutes 8
     defcorn-train oricorn ... --coordinator host0:1234 --num-processes 2 --process-id 0   # several hosts
     defcorn-train clip --workdir runs/clip --data data/clip.npz --eval-data data/clip_test.npz --render 2000 --workers 8
@@ -22,7 +23,8 @@ import sys
 from pathlib import Path
 
 
-def _run_arguments(p: argparse.ArgumentParser, batch_size: int) -> None:
+def _run_arguments(p: argparse.ArgumentParser, batch_size: int,
+                   export_help: str = "write the trained weights (params only) here and stop") -> None:
     """What every resumable training run takes: work folder, budget, batch, seed, logging, export."""
     p.add_argument("--workdir", type=Path, required=True, help="checkpoint + metrics.jsonl (resumed if present)")
     p.add_argument("--minutes", type=float, default=10.0, help="wall-time budget of this run")
@@ -31,7 +33,7 @@ def _run_arguments(p: argparse.ArgumentParser, batch_size: int) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", choices=("default", "small"), default="default", help="network size (small: CPU runs)")
     p.add_argument("--log-every", type=int, default=50)
-    p.add_argument("--export", type=Path, default=None, help="write the trained weights (params only) here and stop")
+    p.add_argument("--export", type=Path, default=None, help=export_help)
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -52,16 +54,23 @@ def _initialize_distributed(args) -> None:
 
 def _train_parser(sub) -> None:
     p = sub.add_parser("oricorn", help="pre-train oriCORN on generated object pairs")
-    _run_arguments(p, batch_size=128)
+    _run_arguments(p, batch_size=128, export_help="write the trained weights here (with the optimiser state in "
+                                                  "optimizer/ and training_log.json) and stop")
+    p.add_argument("--no-optimizer-state", action="store_true",
+                   help="--export: the params (and training log) alone, without the optimiser state")
     _distributed_arguments(p)
     p.add_argument("--data", type=Path, default=None, help="a defcorn-datagen pairs folder (default: generate on the fly)")
     p.add_argument("--shapes-per-category", type=int, default=None, help="cap the library (small runs)")
     p.add_argument("--object-chunk", type=int, default=None,
                    help="objects the pair generator labels at once (GPU: 256; memory ~ chunk * 17 MB)")
     p.add_argument("--init-weights", type=Path, default=None,
-                   help="start from these oriCORN weights (e.g. assets/oricorn) instead of random ones")
+                   help="start from these oriCORN weights (e.g. assets/oricorn) instead of random ones, resuming "
+                        "the optimiser state and step count stored beside them where they fit")
     p.add_argument("--freeze-encoder", action="store_true",
                    help="train the decoders alone: the states, and estimators trained on them, stay valid")
+    p.add_argument("--warmup-steps", type=int, default=0,
+                   help="ramp the learning rate up linearly over this run's first N steps (a fresh optimiser on "
+                        "trained weights, e.g. --init-weights without a stored optimiser state)")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-pairs", type=int, default=1024)
 
@@ -185,6 +194,9 @@ def _eval_parser(sub) -> None:
     p.add_argument("--pairs", type=int, default=2048)
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--shapes-per-category", type=int, default=None)
+    p.add_argument("--occ-inside-fraction", type=float, default=0.0,
+                   help="occupancy queries moved inward from the surface (PairConfig.occ_inside_fraction; training "
+                        "draws them): 0, the default, gives the query mix of the reference accuracies")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
@@ -194,11 +206,13 @@ def _train_oricorn(args) -> dict:
     from defcorn_agent.oricorn.weights import export_weights
 
     if args.export:
-        return {"exported": str(export_weights(args.workdir / "checkpoint", args.export))}
+        out = export_weights(args.workdir / "checkpoint", args.export, optimizer=not args.no_optimizer_state)
+        return {"exported": str(out), "files": sorted(str(f.relative_to(out)) for f in out.rglob("*") if f.is_file())}
     _initialize_distributed(args)
     config = PretrainConfig(batch_size=args.batch_size, seed=args.seed, log_every=args.log_every,
                             eval_every=args.eval_every, eval_pairs=args.eval_pairs,
                             shapes_per_category=args.shapes_per_category, train_encoder=not args.freeze_encoder,
+                            warmup_steps=args.warmup_steps,
                             pair_overrides=(("object_chunk", args.object_chunk), ("query_chunk", 128))
                             if args.object_chunk else ())
     model_config = model_configs.small_config() if args.model == "small" else model_configs.default_config()
@@ -277,11 +291,14 @@ def _eval_oricorn(args) -> dict:
     from defcorn_agent.oricorn.weights import load_weights
 
     params, model_config, meta = load_weights(args.weights)
-    trained_with = meta["config"].get("pretrain", {})  # held-out pairs drawn as the training pairs were
-    sizes = tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ()) if not kv[0].endswith("_chunk"))
-    config = PretrainConfig(shapes_per_category=args.shapes_per_category, pair_overrides=sizes)
+    trained_with = meta["config"].get("pretrain", {})  # held-out pairs of the training pairs' sizes
+    sizes = tuple(tuple(kv) for kv in trained_with.get("pair_overrides", ())
+                  if not kv[0].endswith("_chunk") and not kv[0].startswith("occ_inside"))
+    config = PretrainConfig(shapes_per_category=args.shapes_per_category,
+                            pair_overrides=sizes + (("occ_inside_fraction", args.occ_inside_fraction),))
     metrics = evaluate(params, model_config, held_out_pairs(config, args.pairs, split=args.split))
-    return {"split": args.split, "pairs": args.pairs, "weights_step": meta.get("step"),
+    return {"split": args.split, "pairs": args.pairs, "occ_inside_fraction": args.occ_inside_fraction,
+            "weights_step": meta.get("step"),
             "accuracy": {k: metrics[k] for k in ("occ_acc", "ray_acc", "col_acc", "plane_acc")},
             "depth_mae_m": metrics["depth_mae"], "official_reference": OFFICIAL_REFERENCE, "targets": TARGETS,
             "model": dataclasses.asdict(model_config)}

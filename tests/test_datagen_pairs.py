@@ -1,6 +1,8 @@
 """oriCORN pair generator: shapes, determinism, and labels against trimesh and MuJoCo."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -209,3 +211,78 @@ def test_near_contact_and_label_balance(shard):
     assert 0.3 <= balance["ray_hit"] <= 0.95
     assert 0.35 <= balance["plane"] <= 0.65
     assert balance["near_contact_mean_abs_distance"] <= CONFIG.contact_band
+
+
+# A box cup: outer 6.6 x 6.6 x 8 cm, walls 3 mm, floor 5 mm, open at the top (in its shape frame).
+CUP_HALF, CUP_HEIGHT, CUP_WALL, CUP_FLOOR = 0.033, 0.08, 0.003, 0.005
+
+
+def _box_cup() -> trimesh.Trimesh:
+    outer = trimesh.creation.box([2 * CUP_HALF, 2 * CUP_HALF, CUP_HEIGHT])
+    outer.apply_translation([0.0, 0.0, CUP_HEIGHT / 2])
+    cavity = trimesh.creation.box([2 * (CUP_HALF - CUP_WALL), 2 * (CUP_HALF - CUP_WALL), CUP_HEIGHT])
+    cavity.apply_translation([0.0, 0.0, CUP_FLOOR + CUP_HEIGHT / 2])
+    return trimesh.boolean.difference([outer, cavity], engine="manifold")
+
+
+def _inside_box_cup(x: np.ndarray) -> np.ndarray:
+    """Analytic occupancy of the box cup at shape-frame points (..., 3)."""
+    a = np.abs(x[..., :2]).max(-1)
+    in_outer = (a < CUP_HALF) & (x[..., 2] > 0) & (x[..., 2] < CUP_HEIGHT)
+    in_cavity = (a < CUP_HALF - CUP_WALL) & (x[..., 2] > CUP_FLOOR)
+    return in_outer & ~in_cavity
+
+
+@pytest.fixture(scope="module")
+def cup_pool():
+    from defcorn_env.datagen.pool import _stack
+    from defcorn_env.objects import representative_points
+
+    cup = _box_cup()
+    assert cup.is_watertight and cup.volume > 0
+    parts = [np.asarray(trimesh.creation.box([2 * CUP_HALF] * 2 + [CUP_HEIGHT]).vertices + [0, 0, CUP_HEIGHT / 2],
+                        np.float32)]
+    return _stack([("cup/box", 0, 2, cup, parts, cup.center_mass, representative_points(parts))])
+
+
+def test_inward_queries_label_thin_walls_inside(cup_pool):
+    from defcorn_env.datagen.pairs import occ_query_counts
+
+    config = default_pair_config(batch_size=8, num_surface_points=64, num_occ_queries=240, num_rays=8, num_planes=4,
+                                 source_weights=(1.0, 0.0, 0.0, 0.0))
+    assert config.occ_inside_fraction > 0  # the default, as training uses it
+    before = generate_pair_shard(cup_pool, dataclasses.replace(config, occ_inside_fraction=0.0), seed=3,
+                                 shard_index=0, shard_size=8)
+    after = generate_pair_shard(cup_pool, config, seed=3, shard_index=0, shard_size=8)
+    # Shapes unchanged: the inward share replaces part of the noisy one.
+    assert after["occ_queries"].shape == before["occ_queries"].shape == (8, 2, 240, 3)
+    n_near, n_inside, n_uniform = occ_query_counts(config)
+    assert (n_near, n_inside, n_uniform) == (156, 60, 24) and occ_query_counts(
+        default_pair_config(num_occ_queries=240, occ_inside_fraction=0.0)) == (216, 0, 24)
+
+    # Every label agrees with the analytic occupancy of the posed cup.
+    def shape_frame(arrays):
+        rel = arrays["occ_queries"] - arrays["translation"][:, :, None]
+        return np.einsum("bkji,bkqj->bkqi", arrays["rotation"], rel) / arrays["scale"][..., None, None]
+
+    for arrays in (before, after):
+        x = shape_frame(arrays)
+        wall_gap = np.abs(np.abs(x[..., :2]).max(-1)[..., None] - [CUP_HALF, CUP_HALF - CUP_WALL]).min(-1)
+        clear = np.minimum(wall_gap, np.abs(x[..., 2:] - [0.0, CUP_FLOOR, CUP_HEIGHT]).min(-1)) > MARGIN
+        assert np.mean(arrays["occ_labels"][clear] == _inside_box_cup(x)[clear]) >= MIN_AGREEMENT
+
+    # Thin walls get inside labels: the share of inside labels rises, mostly through the inward queries.
+    inside_before, inside_after = before["occ_labels"].mean(), after["occ_labels"].mean()
+    print(f"inside fraction {inside_before:.3f} -> {inside_after:.3f}")
+    assert inside_after > inside_before + 0.1
+    inward = after["occ_labels"][..., n_near:n_near + n_inside]
+    depth_stratum = np.arange(n_inside) % len(config.occ_inside_depths)
+    rate = [inward[..., depth_stratum == k].mean() for k in range(len(config.occ_inside_depths))]
+    print("inside rate per depth stratum", rate)
+    # Depths of 0.5-1.5 mm (scaled walls: 2.4-3.6 mm): all inside. 1.25-3.75 mm: the walls' share beyond
+    # their thickness is in the cavity or outside; 2.5-7.5 mm: most cross the walls (the floor holds some).
+    assert rate[0] == 1.0 and 0.5 < rate[1] < 0.95 and rate[2] < rate[1] - 0.2
+    x = shape_frame(after)[..., n_near:n_near + n_inside, :]
+    np.testing.assert_array_equal(inward[..., depth_stratum == 0], _inside_box_cup(x[..., depth_stratum == 0, :]))
+    # The noisy queries keep their share, minus the inward queries' (the noisy ones' inside rate stays put).
+    assert abs(after["occ_labels"][..., :n_near].mean() - before["occ_labels"][..., :216].mean()) < 0.05

@@ -5,8 +5,11 @@ boards), drawn fresh each step by the jitted generator of ``defcorn_env.datagen.
 from a shard folder written by ``defcorn-datagen pairs``). Evaluation uses a fixed set of pairs
 from the TEST split: shapes the model never saw.
 
-A work folder holds ``checkpoint/`` (``defcorn_agent.checkpoint``) and ``metrics.jsonl``; calling
-``pretrain`` again on it resumes from the checkpoint.
+A work folder holds ``checkpoint/`` (``defcorn_agent.checkpoint``, with the ``training_log.json`` of
+the runs behind it) and ``metrics.jsonl``; calling ``pretrain`` again on it resumes from the checkpoint.
+A run started from a weights folder resumes the optimiser state and step count stored beside the
+weights, where there is one that fits (``export_weights(..., optimizer=True)``), and continues its
+training log.
 
 Data parallel (``defcorn_agent.parallel``): over several devices the generated global batch comes out
 split over the mesh and the train step runs on every device's rows; on one device nothing changes.
@@ -22,9 +25,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from defcorn_agent.checkpoint import CheckpointError, init_record, load_meta, restore, save
+from defcorn_agent.checkpoint import (
+    OPTIMIZER_DIR, CheckpointError, init_record, load_meta, restore, restore_optimizer, save,
+)
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
+from defcorn_agent.oricorn.training_log import read_log, run_record, start_log, with_run, write_log
 from defcorn_agent.oricorn.weights import load_weights, trains_encoder
 from defcorn_agent.parallel import DataParallel, to_host
 from defcorn_agent.throughput import StepClock
@@ -46,6 +52,10 @@ class PretrainConfig:
     checkpoint_minutes: wall time between checkpoints (one is always written at the end).
     train_encoder: False fine-tunes the decoders alone, f_enc frozen (``create_train_state``): an
         estimator trained on the starting weights' targets then stays valid for the new weights.
+    warmup_steps: over this run's first N steps the parameters move by k / (N + 1) of Adam's update at
+        its k-th step (a linear learning-rate warmup; the moments see every gradient). For a fresh
+        optimiser on trained weights: Adam's first updates are a full learning rate in every
+        parameter at once, which throws trained decoders far off (0: none, as the shipped run).
     """
 
     batch_size: int = 128
@@ -58,6 +68,7 @@ class PretrainConfig:
     checkpoint_minutes: float = 5.0
     pair_overrides: tuple[tuple[str, object], ...] = ()
     train_encoder: bool = True
+    warmup_steps: int = 0
 
 
 def _pair_config(config: PretrainConfig, batch_size: int):
@@ -123,11 +134,18 @@ def evaluate(params, model_config: OricornConfig, batches: list[dict]) -> dict[s
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
+def _blend(old, new, factor):
+    """old + factor * (new - old) over two parameter trees (equal leaves stay exactly equal)."""
+    return jax.tree.map(lambda a, b: a + factor * (b - a), old, new)
+
+
 def restore_or_create(folder: Path, model_config: OricornConfig, seed: int, init_weights: str | Path | None = None,
                       train_encoder: bool = True) -> tuple[TrainState, int, dict | None]:
     """The checkpointed train state in ``folder``, its step and the record of where its first run started
-    (None: random parameters). Without a checkpoint: step 0, with the parameters of the weights folder
-    ``init_weights`` (a fresh optimiser) or random ones."""
+    (None: random parameters). Without a checkpoint: the parameters of the weights folder ``init_weights``
+    or random ones, at step 0 with a fresh optimiser, except where ``init_weights`` holds an optimiser
+    state that fits (the same ``train_encoder``): then its Adam moments and step count are resumed. The
+    record's ``optimizer`` says which ("resumed at step N" or why fresh)."""
     state = create_train_state(jax.random.PRNGKey(seed), model_config, train_encoder)
     if (folder / "meta.json").exists():
         stored = load_meta(folder)["config"]
@@ -146,7 +164,17 @@ def restore_or_create(folder: Path, model_config: OricornConfig, seed: int, init
     params, config, meta = load_weights(init_weights)
     if config != model_config:
         raise CheckpointError(f"{init_weights} holds weights of another model config: {dataclasses.asdict(config)}")
-    return state.replace(params=params), 0, init_record(init_weights, meta)
+    state, init = state.replace(params=params), init_record(init_weights, meta)
+    if not (Path(init_weights) / OPTIMIZER_DIR).exists():
+        return state, 0, {**init, "optimizer": "fresh (the weights have no optimiser state)"}
+    try:
+        if trains_encoder(load_meta(Path(init_weights) / OPTIMIZER_DIR)["config"]) != train_encoder:
+            raise CheckpointError(f"its run had train_encoder={not train_encoder}")
+        state = restore_optimizer(init_weights, state)
+    except (CheckpointError, KeyError) as exc:
+        return state, 0, {**init, "optimizer": f"fresh (the stored optimiser state does not fit: {exc})"}
+    step = int(state.step)
+    return state, step, {**init, "optimizer": f"resumed at step {step}"}
 
 
 def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
@@ -156,7 +184,10 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     """Train until ``minutes`` of wall time or ``max_steps`` total steps, then checkpoint.
 
     ``init_weights``: a weights folder (e.g. ``assets/oricorn``) to start from instead of random
-    parameters, with a fresh optimiser; ignored when the work folder holds a checkpoint (that is resumed).
+    parameters, with its optimiser state where it has one that fits (else a fresh optimiser); ignored
+    when the work folder holds a checkpoint (that is resumed). The checkpoint's ``training_log.json``
+    gets this run (steps, pairs, GPU minutes) after the runs before it: those of the work folder, or
+    of ``init_weights``' log.
 
     ``config.batch_size`` is the global batch, split over ``dp`` (default: every device of every
     process); only process 0 writes the checkpoint and metrics. Returns a summary: steps, seconds,
@@ -170,8 +201,11 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     ckpt = workdir / "checkpoint"
     model_config = model_config or default_config()
     dp = dp or DataParallel.create()
+    resuming = (ckpt / "meta.json").exists()
     state, step, init = restore_or_create(ckpt, model_config, config.seed, init_weights, config.train_encoder)
+    history = (read_log(ckpt) or start_log(ckpt)) if resuming else start_log(init_weights)
     state, step_fn = dp.replicate(state), dp.jit_replicated(train_step)
+    blend = dp.jit_replicated(_blend) if dp.active else jax.jit(_blend)
     meta_config = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config)}
     if init is not None:
         meta_config["init"] = init
@@ -187,10 +221,24 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     clock = StepClock()
     start = last_ckpt = clock.start
     first_step, train_metrics, evaluation = step, {}, {}
+    run_info = {"train_encoder": config.train_encoder, "seed": config.seed,
+                "pair_overrides": [list(kv) for kv in config.pair_overrides],
+                "init": "the work folder's checkpoint" if resuming else init,
+                "data": str(data) if data else "generated"}
+
+    def checkpoint(**extra) -> None:
+        save(ckpt, to_host(state), meta_config, step, **extra)
+        run = run_record(first_step, step, config.batch_size, time.perf_counter() - start, **run_info)
+        write_log(ckpt, with_run(history, run))
+
     bar = tqdm(desc="oriCORN pre-training", unit="step", initial=step, total=max_steps,
                disable=not (progress and dp.is_main))
     while (max_steps is None or step < max_steps) and not dp.agree(time.perf_counter() - start >= 60 * minutes):
+        previous = state.params
         state, metrics = step_fn(state, next(batches))
+        if step - first_step < config.warmup_steps:
+            factor = (step - first_step + 1) / (config.warmup_steps + 1)
+            state = state.replace(params=blend(previous, state.params, factor))
         clock.tick(metrics)
         step += 1
         bar.update(1)
@@ -204,7 +252,7 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
             record("eval", evaluation)
         if time.perf_counter() - last_ckpt > 60 * config.checkpoint_minutes:
             if dp.is_main:
-                save(ckpt, to_host(state), meta_config, step)
+                checkpoint()
             last_ckpt = time.perf_counter()
     bar.close()
     timing = clock.summary(config.batch_size, "pairs", state)
@@ -212,7 +260,7 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
     if evaluation:
         record("eval", evaluation)
     if dp.is_main:
-        save(ckpt, to_host(state), meta_config, step, eval=evaluation)
+        checkpoint(eval=evaluation)
         log.close()
     return {"step": step, "steps_this_run": step - first_step, **timing, "train": train_metrics,
             "eval_test_split": evaluation}

@@ -2,8 +2,11 @@
 
 A weights folder (``assets/oricorn`` ships one) is a ``defcorn_agent.checkpoint`` folder holding
 only the ``params`` tree, with the model config and the training record in ``meta.json`` and a
-``MODEL_CARD.md`` that says how the weights were made. Weights whose encoders are equal make the same
-states, so an estimator trained on one's targets serves the other: ``encoder_sha256`` tells.
+``MODEL_CARD.md`` that says how the weights were made. It may also hold the optimiser state the
+training left (``optimizer/``: a run started from the folder resumes it) and ``training_log.json``
+(the runs behind the weights, with cumulative steps, pairs and GPU minutes). Weights whose encoders
+are equal make the same states, so an estimator trained on one's targets serves the other:
+``encoder_sha256`` tells.
 """
 from __future__ import annotations
 
@@ -38,14 +41,24 @@ def encoder_sha256(params: dict) -> str:
     return hashlib.sha256(serialization.to_bytes(jax.device_get(params["encoder"]))).hexdigest()
 
 
-def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
-    """Write the params of a pre-training checkpoint (a TrainState) as a weights folder."""
+def export_weights(checkpoint: str | Path, out: str | Path, optimizer: bool = False) -> Path:
+    """Write the params of a pre-training checkpoint (a TrainState) as a weights folder, with the checkpoint's
+    ``training_log.json`` beside them; ``optimizer``: also the optimiser state and step count
+    (``checkpoint.OPTIMIZER_DIR``), from which a run started from these weights resumes."""
     from defcorn_agent.oricorn.losses import create_train_state
+    from defcorn_agent.oricorn.training_log import TRAINING_LOG, read_log, write_log
 
     meta = load_meta(checkpoint)
     config = _config_from_meta(meta, Path(checkpoint))
-    template = create_train_state(jax.random.PRNGKey(0), config, trains_encoder(meta["config"]))
-    return export_params(checkpoint, out, template)
+    # Shapes only (traced, never compiled): the checkpoint supplies every value.
+    template = jax.eval_shape(lambda: create_train_state(jax.random.PRNGKey(0), config, trains_encoder(meta["config"])))
+    out = export_params(checkpoint, out, template, optimizer)
+    log = read_log(checkpoint)
+    if log is not None:
+        write_log(out, log)
+    else:
+        (out / TRAINING_LOG).unlink(missing_ok=True)  # one left by an earlier export would not be of these params
+    return out
 
 
 def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:

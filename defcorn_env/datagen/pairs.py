@@ -37,6 +37,11 @@ class PairConfig:
     workspace_half_extent: the pair is shifted uniformly within this cube.
     occ_sigmas / occ_uniform_fraction: occupancy queries are surface samples plus isotropic
         Gaussian noise (the sigmas in equal shares), then a fraction uniform in the bounding box.
+    occ_inside_fraction / occ_inside_depths: that fraction of the queries (taken from the noisy
+        share) are surface samples moved along the inward face normal by a depth uniform within
+        +-50 % of one of the depths (query i of the share gets depth i % len(depths)), so that thin
+        walls get inside samples. Labelled by the winding number like every query: one that crosses
+        a wall thinner than its depth comes out outside. Layout of the Q queries: noisy, inward, uniform.
     ray_distance: ray origins lie this far (uniform) beyond the bounding sphere, on a uniformly
         random direction through a surface sample perturbed by ``ray_target_sigma``.
     plane_offset: plane points are c + n * offset, offset uniform within +-plane_offset * radius of the
@@ -60,6 +65,8 @@ class PairConfig:
     workspace_half_extent: float = 0.3
     occ_sigmas: tuple[float, ...] = (0.002, 0.01, 0.03)
     occ_uniform_fraction: float = 0.1
+    occ_inside_fraction: float = 0.25
+    occ_inside_depths: tuple[float, ...] = (0.001, 0.0025, 0.005)
     ray_distance: tuple[float, float] = (0.5, 1.0)
     ray_target_sigma: float = 0.02
     plane_offset: float = 0.5
@@ -79,11 +86,11 @@ def make_pair_batch(key: jax.Array, pool: dict[str, jax.Array], config: PairConf
 
     Args: key, a PRNG key; pool, ``ShapePool.arrays()``.
     Returns: points, normals (B, 2, N, 3); centroid (B, 2, 3); rep_points (B, 2, 32, 3);
-    occ_queries (B, 2, Q, 3), occ_labels (B, 2, Q) bool; ray_origins, ray_dirs (unit) (B, 2, R, 3),
-    ray_hit (B, 2, R) bool, ray_depth (B, 2, R) (0 where missed), ray_normal (B, 2, R, 3) outward
-    (0 where missed); plane_points, plane_normals (B, 2, L, 3) (normal out of the solid half-space),
-    plane_labels (B, 2, L) bool (some part vertex inside the half-space); collision (B,) bool,
-    distance (B,) GJK distance of the parts (0 when colliding), near_contact (B,) bool;
+    occ_queries (B, 2, Q, 3) (in the order of ``occ_query_counts``), occ_labels (B, 2, Q) bool;
+    ray_origins, ray_dirs (unit) (B, 2, R, 3), ray_hit (B, 2, R) bool, ray_depth (B, 2, R) (0 where missed),
+    ray_normal (B, 2, R, 3) outward (0 where missed); plane_points, plane_normals (B, 2, L, 3) (normal
+    out of the solid half-space), plane_labels (B, 2, L) bool (some part vertex inside the half-space);
+    collision (B,) bool, distance (B,) GJK distance of the parts (0 when colliding), near_contact (B,) bool;
     shape_index (B, 2) i32, source (B, 2) i8, scale (B, 2), rotation (B, 2, 3, 3), translation (B, 2, 3).
     """
     b = config.batch_size
@@ -112,6 +119,14 @@ def make_pair_batch(key: jax.Array, pool: dict[str, jax.Array], config: PairConf
     return {**labels, "collision": distance <= COLLISION_TOL, "distance": distance, "near_contact": near,
             "shape_index": idx.astype(jnp.int32), "source": source, "scale": scale, "rotation": rotation,
             "translation": translation}
+
+
+def occ_query_counts(config: PairConfig) -> tuple[int, int, int]:
+    """(noisy, inward, uniform) occupancy query counts: the queries' layout, in that order."""
+    q = config.num_occ_queries
+    n_uniform = round(config.occ_uniform_fraction * q)
+    n_inside = min(round(config.occ_inside_fraction * q), q - n_uniform)
+    return q - n_uniform - n_inside, n_inside, n_uniform
 
 
 def generate_pair_shard(pool: ShapePool, config: PairConfig, seed: int, shard_index: int,
@@ -214,15 +229,23 @@ def _object_labels(pool: dict[str, jax.Array], key: jax.Array, idx: jax.Array, s
     radius = scale * pool["radius"][idx]
     points, point_normals = _sample_surface(k_surf, tri, areas, normals, config.num_surface_points)
 
-    # Occupancy: noisy surface samples (sigmas in equal shares) plus a uniform share in the AABB.
-    q, n_uniform = config.num_occ_queries, round(config.occ_uniform_fraction * config.num_occ_queries)
-    near_q, _ = _sample_surface(k_occ, tri, areas, normals, q - n_uniform)
-    sigma = jnp.asarray(config.occ_sigmas, jnp.float32)[jnp.arange(q - n_uniform) % len(config.occ_sigmas)]
+    # Occupancy: noisy surface samples (sigmas in equal shares), surface samples moved inward by
+    # stratified depths, and a uniform share in the AABB.
+    n_near, n_inside, n_uniform = occ_query_counts(config)
+    near_q, _ = _sample_surface(k_occ, tri, areas, normals, n_near)
+    sigma = jnp.asarray(config.occ_sigmas, jnp.float32)[jnp.arange(n_near) % len(config.occ_sigmas)]
     k_noise, k_box = jax.random.split(k_occ_noise)
     near_q = near_q + sigma[:, None] * jax.random.normal(k_noise, near_q.shape)
     lo, hi = verts.min(0), verts.max(0)
     box_q = lo + (hi - lo) * jax.random.uniform(k_box, (n_uniform, 3))
-    occ_queries = jnp.concatenate([near_q, box_q])
+    shares = [near_q, box_q]
+    if n_inside:  # a key of its own: without the inward share the other queries are those of before
+        k_in_surf, k_in_depth = jax.random.split(jax.random.fold_in(k_occ, 1))
+        surf_q, surf_n = _sample_surface(k_in_surf, tri, areas, normals, n_inside)
+        depth = jnp.asarray(config.occ_inside_depths, jnp.float32)[jnp.arange(n_inside) % len(config.occ_inside_depths)]
+        depth = depth * jax.random.uniform(k_in_depth, (n_inside,), minval=0.5, maxval=1.5)
+        shares.insert(1, surf_q - depth[:, None] * surf_n)
+    occ_queries = jnp.concatenate(shares)
     occ_labels = points_inside_mesh(verts, faces, occ_queries, config.query_chunk)
 
     # Rays through perturbed surface samples, from beyond the bounding sphere.
