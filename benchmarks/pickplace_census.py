@@ -63,7 +63,7 @@ def evidence(row: dict) -> str:
                 text += f", grip {a['p05_grip_N']:.0f}-{a['median_grip_N']:.0f} N, slip {100 * a['slip_m']:.1f} cm"
             parts.append(text + f", hand accel max {a['max_hand_accel']:.1f} m/s^2")
     if row["failure"] and not row["failure"].startswith("execution"):
-        parts.append(row["failure"])
+        parts.append(row["failure"] + (f" ({row['error']})" if row.get("error") else ""))
     return "; ".join(parts)
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -317,21 +318,27 @@ class DefCornAgent:
             # is checked against everything, the held object against everything but the goal
             carrying = self._carry_checker(plan, latent, others.without(plan.goal_slots))
             arm = self._checker(with_attached(latent), others)
+        failures: Counter[str] = Counter()
         for candidate in reach_order(candidates)[:cfg.place_tries]:
             try:
                 stages = place_configurations(ik, candidate.hand_pose(plan.grasp.pose), plan.grasp.configurations["lift"],
                                               cfg.approach, cfg.ik_restarts)
-            except PlanningError:
+            except PlanningError as exc:
+                failures[f"IK {str(exc).split(':')[0]}"] += 1
                 continue
             # The place pose itself is certified by plan_placements; the descent to it must be free.
             descent = interpolate_path(np.concatenate([stages["preplace"][None], stages["descent"]]),
                                        cfg.grasp.resolution)[:-1]
-            if carrying(descent).any() or (onto and arm(descent).any()):
+            if carrying(descent).any():
+                failures["descent: held object or hand collides"] += 1
+                continue
+            if onto and arm(descent).any():
+                failures["descent: arm collides"] += 1
                 continue
             plan.placement, plan.place_configurations = candidate, stages
             return
         raise NoPlacementError(f"none of the {min(len(candidates), cfg.place_tries)} best of {len(candidates)} "
-                               "placements is reachable with a free descent")
+                               f"placements is reachable with a free descent ({dict(failures)})")
 
     def _carry_checker(self, plan: Plan, latent, others) -> CollisionChecker:
         """The arm with the target (hypothesis 0's state) held at the grasp, against everything else."""

@@ -190,7 +190,8 @@ def episode_row(start: EpisodeStart, plan: Plan, outcome: Outcome, execution_s: 
     return {"seed": start.seed, "template": command["template"], "relation": command["relation"],
             "command": command["text"], "success": outcome.success, "failure": failure,
             "times_s": {k: round(v, 3) for k, v in plan.times.items()}, "plan_s": round(plan.total_seconds, 3),
-            "execution_s": round(execution_s, 3) if plan.ok else None, **plan_evidence(start, plan),
+            "execution_s": round(execution_s, 3) if plan.ok else None,
+            "error": None if plan.ok else str(plan.error)[:400], **plan_evidence(start, plan),
             "held": list(outcome.held), "actions": list(outcome.traces)}
 
 
