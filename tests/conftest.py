@@ -43,3 +43,16 @@ def agent_env():
     env = gym.make("defcorn/PickPlace-v0", num_views=2, height=48, width=84, scene_kind="table").unwrapped
     yield env
     env.close()
+
+
+@pytest.fixture(scope="session")
+def user_mesh_folder(tmp_path_factory):
+    """A folder of three small user meshes, as a user would have them: a box "milk.obj", a cylinder
+    "can.stl" (a known category) and a cone "funnel.stl" (sizes in metres)."""
+    import trimesh
+
+    folder = tmp_path_factory.mktemp("user_meshes")
+    trimesh.creation.box([0.06, 0.06, 0.12]).export(folder / "milk.obj")
+    trimesh.creation.cylinder(0.03, 0.10, sections=24).export(folder / "can.stl")
+    trimesh.creation.cone(0.04, 0.08, sections=24).export(folder / "funnel.stl")
+    return folder

@@ -141,3 +141,16 @@ def test_command_dict_round_trip_and_validation():
         Command("Place the can.", "place_up", 4, "the can", None, None, "up")
     with pytest.raises(InfeasibleCommandError, match="differ"):
         Command("Place the can on top of the can.", "place_up", 4, "the can", 4, "the can", "up")
+
+
+def test_objects_are_named_by_their_noun_where_they_have_one():
+    # user meshes: category "object", named by their file stems; two cans told apart by colour
+    scene = [SimpleNamespace(category="object", noun="milk carton", colour_name="white", material="matte"),
+             SimpleNamespace(category="object", noun="funnel", colour_name="red", material="matte"),
+             SimpleNamespace(category="can", noun="can", colour_name="red", material="matte"),
+             SimpleNamespace(category="can", noun="can", colour_name="blue", material="matte"),
+             obj("mug", "red", "shiny")]  # no noun: its category
+    assert referring_phrases(scene) == ["the milk carton", "the funnel", "the red can", "the blue can", "the mug"]
+    command = sample_command(scene[:2], np.random.default_rng(0), all_relations, template="place_left")
+    assert re.fullmatch(r"(Place|Move) the (milk carton|funnel) to the left of the (milk carton|funnel)\.",
+                        command.text), command.text

@@ -7,7 +7,7 @@ from defcorn_agent.errors import DefcornAgentError
 
 INFERENCE_AND_TOOLS = ["checkpoint", "demo", "estimator.config", "estimator.hull", "grounding.clip", "grounding.clip_data",
                        "grounding.commands", "grounding.ground", "parallel", "perception", "pickplace_eval",
-                       "planning.errors", "segmentation.model"]
+                       "photos", "planning.errors", "segmentation.model"]
 
 
 def test_every_agent_error_class_derives_from_the_base():

@@ -249,3 +249,91 @@ def test_scripted_place_left_succeeds_and_wrong_side_fails():
         _, reward, _, _, info = env.step({"path": np.stack([q_up, q_over, q_down]), "gripper": 0})
         assert reward == expect, (target_side, info["object_poses"])
         env.close()
+
+
+# ---------------------------------------------------------------------------------------- your own objects
+def _stem(spec: dict) -> str:
+    from pathlib import Path
+
+    return Path(spec["mesh_path"]).stem
+
+
+def _named(info, index):
+    """The noun of object ``index`` in info["phrases"] ("the matte blue milk" -> "milk")."""
+    return info["phrases"][index].split()[-1]
+
+
+def test_a_folder_of_your_meshes_is_the_scene_and_the_commands_name_them(user_mesh_folder):
+    from defcorn_agent.grounding.commands import parse_command
+    from defcorn_env.objects import load_mesh_folder
+
+    meshes = load_mesh_folder(user_mesh_folder)
+    env = make(objects=meshes, num_views=2, height=48, width=48, scene_kind="table")
+    assert env.config.objects == tuple(m.spec for m in meshes)
+    seen_templates = set()
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        # only the given objects, each once (num_objects None: all of them), in the folder's order
+        assert [_stem(s) for s in info["object_specs"]] == ["can", "funnel", "milk"]
+        assert all(s["split"] == "user" for s in info["object_specs"])
+        assert info["categories"] == ["can", "object", "object"]
+        assert [_named(info, k) for k in range(3)] == ["can", "funnel", "milk"]
+        command = info["command"]
+        parsed = parse_command(obs["command"])
+        # the command names its objects by their stems, as info["phrases"] does
+        assert parsed.target == _named(info, command["target_index"]) in ("can", "funnel", "milk")
+        assert command["target_phrase"] == f"the {parsed.target}"
+        if command["goal_index"] is not None:
+            assert parsed.goal == _named(info, command["goal_index"]) != parsed.target
+        assert "object" not in obs["command"]
+        seen_templates.add(command["template"])
+        assert obs["images"].std() > 5
+    assert len(seen_templates) > 1
+    obs, info = env.reset(seed=5, options={"template": "fetch"})
+    assert info["command"]["template"] == "fetch" and parse_command(obs["command"]).target in ("can", "funnel", "milk")
+    env.close()
+
+
+def test_a_scene_holds_num_objects_of_your_objects_each_once(user_mesh_folder):
+    from defcorn_env.objects import load_mesh_folder
+
+    env = make(objects=load_mesh_folder(user_mesh_folder), num_objects=2, num_views=2, height=48, width=48)
+    draws = set()
+    for seed in range(4):
+        _, info = env.reset(seed=seed)
+        stems = [_stem(s) for s in info["object_specs"]]
+        assert len(stems) == len(set(stems)) == 2 and set(stems) <= {"can", "funnel", "milk"}
+        draws.add(tuple(stems))
+    assert len(draws) > 1  # each scene draws its own pair
+    env.close()
+
+
+@pytest.mark.parametrize("objects, extra, message", [
+    ([], {}, r"objects must hold at least one object, got an empty list"),
+    ("meshes/", {}, r"objects must be a list of ObjectAssets or ObjectSpecs \(load a folder with "
+                    r"defcorn_env\.objects\.load_mesh_folder\), got str"),
+    (["milk.obj"], {}, r"objects\[0\] must be an ObjectAsset or ObjectSpec, got str"),
+    (7, {}, r"objects must be a list of ObjectAssets or ObjectSpecs, got int"),
+    ("folder", {"num_objects": 5}, r"num_objects is 5 but objects holds only 3"),
+])
+def test_your_objects_are_checked_at_make(user_mesh_folder, objects, extra, message):
+    from defcorn_env.objects import load_mesh_folder
+
+    if objects == "folder":
+        objects = load_mesh_folder(user_mesh_folder)
+    for task in ("defcorn/PickPlace-v0", "defcorn/Grasp-v0", "defcorn/MotionPlan-v0"):
+        with pytest.raises(InvalidSceneError, match=message):
+            gym.make(task, objects=objects, **extra)
+
+
+def test_a_folder_whose_every_file_was_skipped_is_refused_at_make(tmp_path):
+    from defcorn_env.errors import InvalidMeshError
+    from defcorn_env.objects import ObjectSpec, load_mesh_folder
+
+    (tmp_path / "broken.obj").write_text("not a mesh")
+    loaded = load_mesh_folder(tmp_path, strict=False)
+    with pytest.raises(InvalidSceneError, match=r"empty list: all 1 files were skipped \(see its \.reports\)"):
+        gym.make("defcorn/PickPlace-v0", objects=loaded)
+    gone = ObjectSpec("object", 0, "user", 1.0, "red", "matte", mesh_path=str(tmp_path / "gone.obj"))
+    with pytest.raises(InvalidMeshError, match=r"gone\.obj: cannot read mesh"):  # at make, not at the first reset
+        gym.make("defcorn/PickPlace-v0", objects=[gone])

@@ -76,3 +76,26 @@ def test_lifting_50_cm_succeeds_and_20_cm_does_not():
         _, reward, _, _, info = _scripted_grasp(env, lift)
         assert info["held"] and reward == expect
     env.close()
+
+
+def test_your_objects_on_the_table(user_mesh_folder):
+    from pathlib import Path
+
+    from defcorn_env.objects import load_mesh_folder
+
+    meshes = load_mesh_folder(user_mesh_folder)
+    env = make(objects=meshes)
+    assert env.config.num_objects == 3  # the paper's 5, or all of yours where they are fewer
+    for seed in (1, 2):
+        obs, info = env.reset(seed=seed)
+        assert env.scene.kind == "table"
+        assert [Path(s["mesh_path"]).stem for s in info["object_specs"]] == ["can", "funnel", "milk"]
+        k = info["command"]["target_index"]
+        noun = info["phrases"][k].split()[-1]
+        assert info["command"]["template"] == "fetch" and obs["command"] == f"Fetch the {noun}."
+        np.testing.assert_allclose(obs[OBS_TARGET_POSITION], env._built.world_centroids(env.data)[k], atol=1e-5)
+    env.close()
+    two = make(objects=meshes, num_objects=2)
+    _, info = two.reset(seed=1)
+    assert len(info["object_specs"]) == 2
+    two.close()

@@ -95,3 +95,21 @@ def test_check_env_passes():
     e = gym.make("defcorn/MotionPlan-v0", num_views=2, height=32, width=32, check_nodes=20)
     check_env(e.unwrapped, skip_render_check=True)
     e.close()
+
+
+def test_your_objects_on_the_shelf(user_mesh_folder):
+    from pathlib import Path
+
+    from defcorn_env.objects import load_mesh_folder
+
+    env = gym.make("defcorn/MotionPlan-v0", objects=load_mesh_folder(user_mesh_folder), num_views=2, height=48,
+                   width=48).unwrapped
+    obs, info = env.reset(seed=4)
+    assert env.scene.kind == "shelf"
+    assert [Path(s["mesh_path"]).stem for s in info["object_specs"]] == ["can", "funnel", "milk"]
+    for placed in env.scene.objects:  # standing on a board, settled
+        assert abs(placed.pos[2] - env.scene.surfaces[placed.surface].height) < 0.02
+    assert not robot_contacts(env.built, env.data, env.start).scene
+    assert not robot_contacts(env.built, env.data, env.goal).scene
+    assert env.observation_space.contains(obs)
+    env.close()

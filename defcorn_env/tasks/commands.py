@@ -3,7 +3,9 @@
 "Fetch / Give me [obj]" and "Place / Move [obj1] [left | right | in front | behind | inside | up]
 of [obj2]", written in natural English, e.g. "Place the shiny red mug to the left of the blue
 bowl." or "Give me the can.". Objects are referred to by the shortest phrase that picks them out
-uniquely in their scene (category, then colour or material, then both).
+uniquely in their scene (noun, then colour or material, then both). The noun is the object's
+``noun`` where it has one (a user mesh: its file stem in words, "milk carton"; ``ObjectAsset.noun``),
+else its category, so a command names an object as ``ObjectAsset.phrase`` (``info["phrases"]``) does.
 """
 from __future__ import annotations
 
@@ -40,6 +42,12 @@ class Describable(Protocol):
     category: str  # bowl, bottle, cup, can, mug, camera, or "object"
     colour_name: str  # e.g. "red"
     material: str  # "matte" | "shiny" | "transparent"
+    # optional ``noun``: what the object is called (ObjectAsset.noun; absent: the category)
+
+
+def object_noun(obj: Describable) -> str:
+    """What a command calls ``obj``: its ``noun`` attribute (a user mesh's file stem in words) or its category."""
+    return getattr(obj, "noun", None) or obj.category
 
 
 def template_relation(template: str) -> str | None:
@@ -99,23 +107,23 @@ def _phrase(category: str, colour: str | None = None, material: str | None = Non
 def referring_phrases(objects: Sequence[Describable]) -> list[str | None]:
     """For each object, the shortest noun phrase that identifies it uniquely among ``objects``.
 
-    "the mug" if its category is unique; else "the red mug" if its colour is unique within the
-    category, else "the shiny mug" if its material is; else "the shiny red mug" if that pair
-    is unique; else None (the object cannot be referred to unambiguously).
-    Returns a list of length ``len(objects)``.
+    "the mug" if its noun (``object_noun``: the category, or a user mesh's name) is unique; else
+    "the red mug" if its colour is unique among objects of that noun, else "the shiny mug" if its
+    material is; else "the shiny red mug" if that pair is unique; else None (the object cannot be
+    referred to unambiguously). Returns a list of length ``len(objects)``.
     """
-    keys = [(o.category, o.colour_name, o.material) for o in objects]
+    keys = [(object_noun(o), o.colour_name, o.material) for o in objects]
     phrases: list[str | None] = []
-    for category, colour, material in keys:
-        peers = [k for k in keys if k[0] == category]
+    for noun, colour, material in keys:
+        peers = [k for k in keys if k[0] == noun]
         if len(peers) == 1:
-            phrases.append(_phrase(category))
+            phrases.append(_phrase(noun))
         elif sum(k[1] == colour for k in peers) == 1:
-            phrases.append(_phrase(category, colour=colour))
+            phrases.append(_phrase(noun, colour=colour))
         elif sum(k[2] == material for k in peers) == 1:
-            phrases.append(_phrase(category, material=material))
-        elif peers.count((category, colour, material)) == 1:
-            phrases.append(_phrase(category, colour=colour, material=material))
+            phrases.append(_phrase(noun, material=material))
+        elif peers.count((noun, colour, material)) == 1:
+            phrases.append(_phrase(noun, colour=colour, material=material))
         else:
             phrases.append(None)
     return phrases

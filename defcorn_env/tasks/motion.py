@@ -7,6 +7,8 @@ joint-space path (K, 7); the env scores it on the TRUE geometry (MuJoCo collisio
 ``check_nodes`` equally spaced nodes of the polyline start -> path[0] -> ... -> path[-1]):
 success = the path ends at the goal and no node touches the scene; also the nodes in collision,
 the deepest penetration and the nodes in self-collision (reported, not part of success).
+``objects=load_mesh_folder(folder)`` stands your own objects on the boards instead of the
+library's (``num_objects`` of them, None: all, at most 7; each must fit under a board).
 """
 from __future__ import annotations
 
@@ -23,7 +25,10 @@ from defcorn_env.errors import InvalidActionError, InvalidSceneError
 from defcorn_env.render import SceneRenderer
 from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.actions import validate_arm_path
-from defcorn_env.tasks.options import check_images, check_int, check_objects, check_range, check_real, configure
+from defcorn_env.objects import ObjectSpec, build_object
+from defcorn_env.tasks.options import (
+    check_images, check_int, check_object_list, check_objects, check_range, check_real, configure,
+)
 from defcorn_env.tasks.reach import Reacher, forward_rotation, robot_contacts
 from defcorn_env.tasks.viewer import SceneViewerMixin
 
@@ -47,10 +52,13 @@ class MotionPlanConfig:
     clearance: float = 0.01  # start and goal keep this far from the scene
     insert_depth: tuple[float, float] = (0.03, 0.12)  # end-effector site beyond the shelf front
     max_problem_tries: int = 60
+    # your own objects instead of the procedural library (as PickPlaceConfig.objects)
+    objects: tuple[ObjectSpec, ...] | None = None
 
     def __post_init__(self):
         """Every option checked (InvalidSceneError naming it), so a bad one fails at ``gym.make``."""
         check_objects(self.num_objects, self.split)
+        object.__setattr__(self, "objects", check_object_list(self.objects, self.num_objects))
         check_images(self.height, self.width, self.num_views)
         check_int("check_nodes", self.check_nodes, 2)
         check_int("max_problem_tries", self.max_problem_tries, 1)
@@ -113,6 +121,8 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
 
     def __init__(self, config: MotionPlanConfig | None = None, render_mode: str | None = None, **overrides):
         self.config = configure(config or default_config(), overrides)
+        for spec in self.config.objects or ():
+            build_object(spec)  # a user mesh that cannot be read fails here (InvalidMeshError), not at reset
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -147,7 +157,8 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
         cfg = self.config
         scene_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31))
         for attempt in range(10):
-            scene, _ = sample_scene(scene_seed + 7919 * attempt, "shelf", cfg.num_objects, cfg.num_views, cfg.split)
+            scene, _ = sample_scene(scene_seed + 7919 * attempt, "shelf", cfg.num_objects, cfg.num_views, cfg.split,
+                                    objects=cfg.objects)
             self._load(scene)
             problem = self._sample_problem(np.random.default_rng([scene_seed, attempt, 2]))
             if problem is not None:

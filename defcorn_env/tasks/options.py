@@ -11,6 +11,7 @@ from collections.abc import Collection, Sequence
 from typing import Any, TypeVar
 
 from defcorn_env.errors import InvalidSceneError
+from defcorn_env.objects import ObjectAsset, ObjectSpec
 from defcorn_env.render import MAX_VIEWS, MIN_VIEWS
 from defcorn_env.scenes.sampler import MAX_OBJECTS
 from defcorn_env.scenes.spec import SCENE_KINDS
@@ -66,6 +67,38 @@ def check_objects(num_objects: Any, split: Any) -> None:
     if num_objects is not None:
         check_int("num_objects", num_objects, 1, MAX_OBJECTS)
     check_choice("split", split, SHAPE_SPLITS)
+
+
+def check_object_list(objects: Any, num_objects: Any) -> tuple[ObjectSpec, ...] | None:
+    """The ``objects`` option as a tuple of ObjectSpecs, or None (the procedural library).
+
+    ``objects``: a non-empty list (or tuple) of ObjectAssets -- what ``load_mesh_folder`` returns -- or
+    ObjectSpecs; each scene then holds ``num_objects`` of them (None: all, at most MAX_OBJECTS), each at
+    most once, so ``num_objects`` may not exceed their count.
+    """
+    if objects is None:
+        return None
+    if isinstance(objects, (str, bytes)) or not isinstance(objects, Sequence):
+        hint = " (load a folder with defcorn_env.objects.load_mesh_folder)" if isinstance(objects, (str, bytes)) \
+            or hasattr(objects, "__fspath__") else ""
+        raise InvalidSceneError(f"objects must be a list of ObjectAssets or ObjectSpecs{hint}, "
+                                f"got {type(objects).__name__}")
+    if not objects:
+        skipped = [r for r in getattr(objects, "reports", ()) if r.status == "skipped"]
+        why = f": all {len(skipped)} files were skipped (see its .reports)" if skipped else ""
+        raise InvalidSceneError(f"objects must hold at least one object, got an empty list{why}")
+    specs = []
+    for k, obj in enumerate(objects):
+        if isinstance(obj, ObjectAsset):
+            obj = obj.spec
+        if not isinstance(obj, ObjectSpec):
+            raise InvalidSceneError(f"objects[{k}] must be an ObjectAsset or ObjectSpec, got {type(obj).__name__}")
+        specs.append(obj)
+    if num_objects is not None and not isinstance(num_objects, bool) and isinstance(num_objects, numbers.Integral) \
+            and num_objects > len(specs):
+        raise InvalidSceneError(f"num_objects is {num_objects} but objects holds only {len(specs)} "
+                                "(each scene holds each object at most once)")
+    return tuple(specs)
 
 
 def check_range(name: str, value: Any) -> None:

@@ -6,6 +6,11 @@ a robot would have: images, camera parameters, the command, joint positions, and
 setup is calibrated to know -- where its base stands and the static furniture's boxes (as in
 Grasp-v0 and MotionPlan-v0; the objects are not given). Ground truth is in ``info`` for evaluation
 and data generation. ``reset(options={"command": Command})`` replaces the sampled command.
+
+``gym.make("defcorn/PickPlace-v0", objects=load_mesh_folder("my_meshes/"))`` runs the task on your
+own objects (ObjectAssets or ObjectSpecs) instead of the procedural library: each episode's scene
+holds ``num_objects`` of them (None: all, at most 7), placed at random and settled, and the commands
+name them as ``info["phrases"]`` does, by their file stems ("milk_carton.obj": "the milk carton").
 """
 from __future__ import annotations
 
@@ -25,8 +30,10 @@ from defcorn_env.scenes import SceneModel, SceneSpec, build_scene, sample_scene
 from defcorn_env.tasks.actions import GRIPPER_SPACE, validate_arm_path, validate_gripper
 from defcorn_env.tasks.commands import TEMPLATES, Command, sample_command
 from defcorn_env.tasks.motion import MAX_BOXES, box_array
+from defcorn_env.objects import ObjectSpec, build_object
 from defcorn_env.tasks.options import (
-    check_choice, check_flag, check_images, check_int, check_objects, check_real, check_scene_kind, configure,
+    check_choice, check_flag, check_images, check_int, check_object_list, check_objects, check_real,
+    check_scene_kind, configure,
 )
 from defcorn_env.tasks.predicates import Placement, feasible_relations, fetch_succeeded, relation_holds
 from defcorn_env.tasks.viewer import SceneViewerMixin
@@ -56,11 +63,15 @@ class PickPlaceConfig:
     waypoint_seconds: float = 1.0  # ... or for at most this long
     gripper_seconds: float = 0.6  # time given to the fingers after a path
     lift_height: float = 0.10  # fetch / give: lift the target this much while holding it
+    # your own objects instead of the procedural library: ObjectAssets (load_mesh_folder's) or ObjectSpecs,
+    # held as ObjectSpecs; each scene holds num_objects of them (None: all, at most 7), each at most once
+    objects: tuple[ObjectSpec, ...] | None = None
 
     def __post_init__(self):
         """Every option checked (InvalidSceneError naming it), so a bad one fails at ``gym.make``."""
         check_scene_kind(self.scene_kind)
         check_objects(self.num_objects, self.split)
+        object.__setattr__(self, "objects", check_object_list(self.objects, self.num_objects))
         check_images(self.height, self.width, self.num_views)
         check_flag("hand_camera", self.hand_camera)
         check_choice("template", self.template, (None, *TEMPLATES))
@@ -95,6 +106,8 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
 
     def __init__(self, config: PickPlaceConfig | None = None, render_mode: str | None = None, **overrides):
         self.config = configure(config or default_config(), overrides)
+        for spec in self.config.objects or ():
+            build_object(spec)  # a user mesh that cannot be read fails here (InvalidMeshError), not at reset
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -134,7 +147,8 @@ class PickPlaceEnv(SceneViewerMixin, gym.Env):
             if not isinstance(scene, SceneSpec):
                 raise InvalidSceneError("options['scene'] must be a SceneSpec")
         else:
-            scene, _ = sample_scene(scene_seed, cfg.scene_kind, cfg.num_objects, cfg.num_views, cfg.split)
+            scene, _ = sample_scene(scene_seed, cfg.scene_kind, cfg.num_objects, cfg.num_views, cfg.split,
+                                    objects=cfg.objects)
         self._load(scene)
         self._start = object_placements(self._built, self.data)
         if "command" in options:
