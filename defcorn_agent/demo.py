@@ -187,11 +187,26 @@ def _agent(config: DemoConfig):
     return DefCornAgent(agent)
 
 
+PERCEPTION_METHODS = ("hull", "def", "hull+def")
+"""``defcorn_agent.perception.METHODS`` (that module imports JAX; tests/test_cli.py checks that they agree)."""
+
+
+def default_vocabulary() -> tuple[str, ...]:
+    """The words of the default agent's object phrases, ``defcorn_agent.agent.VOCABULARY`` (that module imports
+    JAX, torch and open_clip; tests/test_cli.py checks that they agree)."""
+    from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
+
+    return tuple(CATEGORIES) + tuple(COLOURS) + tuple(MATERIALS)
+
+
 def check_config(config: DemoConfig) -> None:
-    """DemoError for options no episode can run with, before any model loads."""
-    from defcorn_agent.perception import METHODS
+    """DemoError for options no episode can run with, before any model loads: nothing here imports JAX,
+    torch or open_clip. ``config.command`` is parsed and its object words checked against the agent's
+    vocabulary (whether they name objects of the scene is known only once the scene is sampled)."""
+    from defcorn_agent.grounding.commands import CommandError, check_vocabulary, parse_command
     from defcorn_env.render import MAX_VIEWS, MIN_VIEWS
     from defcorn_env.scenes import MAX_OBJECTS, SCENE_KINDS
+    from defcorn_env.tasks.commands import TEMPLATES
 
     if config.scene not in SCENE_KINDS:
         raise DemoError(f"--scene must be one of {SCENE_KINDS}, got {config.scene!r}")
@@ -199,12 +214,22 @@ def check_config(config: DemoConfig) -> None:
         raise DemoError(f"--views must lie in {MIN_VIEWS}..{MAX_VIEWS}, got {config.views}")
     if config.objects is not None and not 1 <= config.objects <= MAX_OBJECTS:
         raise DemoError(f"--objects must lie in 1..{MAX_OBJECTS}, got {config.objects}")
-    if config.perception not in METHODS:
-        raise DemoError(f"--perception must be one of {METHODS}, got {config.perception!r}")
+    if config.perception not in PERCEPTION_METHODS:
+        raise DemoError(f"--perception must be one of {PERCEPTION_METHODS}, got {config.perception!r}")
     if min(config.size) < 8:
         raise DemoError(f"--size must be at least 8 x 8 pixels, got {config.size}")
+    if config.template is not None and config.template not in TEMPLATES:
+        raise DemoError(f"--template must be one of {TEMPLATES}, got {config.template!r}")
     if config.estimator is not None and not Path(config.estimator).is_dir():
         raise DemoError(f"--estimator {config.estimator} is not a folder")
+    if config.command is not None:
+        vocabulary = default_vocabulary() if config.agent is None else config.agent.vocabulary
+        try:
+            parsed = parse_command(config.command)
+            if vocabulary is not None:
+                check_vocabulary(parsed, vocabulary)
+        except CommandError as exc:
+            raise DemoError(f"--command: {exc}") from exc
 
 
 def failure_reason(plan, episode: dict) -> str | None:
@@ -433,33 +458,82 @@ def _append_totals(path: Path, summary: dict) -> None:
                     f"| **total** | **{summary['total_wall_s']:.2f}** (CPU {summary['total_cpu_s']:.1f} s) |\n")
 
 
+DESCRIPTION = """\
+Run one language pick-and-place episode of defcorn/PickPlace-v0, offline on a CPU, and write a report
+folder (--out): report.md (the command, the verdict, the time of every stage, grounding scores, grasp,
+placement, paths), summary.json (the same as data) and the pictures views.png, estimate.png,
+grounding.png, grasp.png, path.png and outcome.png.
+
+The agent plans from the camera images alone (--perception: by default the visual hull of the
+segmentation net's masks), or with --oracle from the true object states (labelled so everywhere), and
+the env executes the plan under physics. --command replaces the scene's own command: "Fetch / Give me
+[object]" or "Place / Move [object] [relation] [object]", with relation one of left of, right of, in
+front of, behind, inside, on top of; its objects must be objects of the scene, named by these words:
+{words}.
+
+examples (on a fresh clone):
+  defcorn-demo
+  defcorn-demo --command "Fetch the can." --seed 6 --views 3
+  defcorn-demo --template place_left
+  defcorn-demo --oracle
+  defcorn-demo --perception def --threshold 0.1
+
+JAX's compilation cache (--cache-dir) lets every run after the first skip most compilation. Exit
+status: 0 when the episode succeeds, 1 when it fails (the report says why), 2 for a mistake in the
+options or the command, found before any model loads where the scene is not needed to find it.
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="defcorn-demo", description=__doc__,
+    """The options of ``defcorn-demo``, with their ranges checked while parsing (nothing here imports JAX)."""
+    import textwrap
+
+    from defcorn_agent.cli import fraction, image_side, int_range, seed_int
+    from defcorn_env.render import MAX_VIEWS, MIN_VIEWS
+    from defcorn_env.scenes import MAX_OBJECTS, SCENE_KINDS
+    from defcorn_env.tasks.commands import TEMPLATES
+
+    words = textwrap.fill(", ".join(default_vocabulary()), 100)
+    parser = argparse.ArgumentParser(prog="defcorn-demo", description=DESCRIPTION.format(words=words),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     d = DemoConfig()
-    parser.add_argument("--command", default=None, help="the language command (default: the env's)")
-    parser.add_argument("--template", default=None, help="without --command: the env's template, e.g. place_left")
-    parser.add_argument("--seed", type=int, default=d.seed, help="the scene's seed")
-    parser.add_argument("--scene", choices=("table", "shelf"), default=d.scene, help="the furniture")
-    parser.add_argument("--views", type=int, default=d.views, help="fixed cameras, 2-5")
-    parser.add_argument("--objects", type=int, default=None, help="objects in the scene, 1-7 (default: drawn)")
+    command = parser.add_mutually_exclusive_group()
+    command.add_argument("--command", default=None,
+                         help="the language command, e.g. \"Fetch the can.\" (default: the scene's own)")
+    command.add_argument("--template", choices=TEMPLATES, default=None, metavar="TEMPLATE",
+                         help=f"the template of the scene's own command, one of: {', '.join(TEMPLATES)} "
+                              "(default: drawn)")
+    parser.add_argument("--seed", type=seed_int, default=d.seed,
+                        help=f"the scene's seed: objects, cameras and command (default: {d.seed})")
+    parser.add_argument("--scene", choices=SCENE_KINDS, default=d.scene,
+                        help=f"the furniture the objects stand on (default: {d.scene})")
+    parser.add_argument("--views", type=int_range(MIN_VIEWS, MAX_VIEWS), default=d.views,
+                        help=f"fixed cameras, {MIN_VIEWS}-{MAX_VIEWS} (default: {d.views})")
+    parser.add_argument("--objects", type=int_range(1, MAX_OBJECTS), default=None,
+                        help=f"objects in the scene, 1-{MAX_OBJECTS} (default: drawn)")
     parser.add_argument("--oracle", action="store_true", help="plan on ground-truth object states, not estimated ones")
-    parser.add_argument("--perception", choices=("hull", "def", "hull+def"), default=d.perception,
-                        help="how objects are estimated from the views (default: hull)")
+    parser.add_argument("--perception", choices=PERCEPTION_METHODS, default=d.perception,
+                        help=f"how objects are estimated from the views (default: {d.perception})")
     parser.add_argument("--estimator", type=Path, default=None,
-                        help="DEF weights for --perception def / hull+def (default assets/estimator)")
-    parser.add_argument("--threshold", type=float, default=None,
-                        help="slot confidence the estimator must exceed (default: its epsilon; the shipped, "
+                        help="DEF weights for --perception def / hull+def (default: the shipped assets/estimator)")
+    parser.add_argument("--threshold", type=fraction, default=None,
+                        help="slot confidence, 0-1, the estimator must exceed (default: its epsilon; the shipped, "
                              "undertrained weights keep nothing at 0.5)")
-    parser.add_argument("--size", type=int, nargs=2, default=d.size, metavar=("H", "W"), help="camera image size")
-    parser.add_argument("--out", type=Path, default=d.out, help="report folder")
-    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="JAX compilation cache")
+    parser.add_argument("--size", type=image_side, nargs=2, default=d.size, metavar=("H", "W"),
+                        help=f"camera image size, at least 8 x 8 (default: {d.size[0]} {d.size[1]})")
+    parser.add_argument("--out", type=Path, default=d.out, help=f"report folder (default: {d.out})")
+    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE,
+                        help="JAX compilation cache (default: ~/.cache/defcorn/jax)")
     parser.add_argument("--no-cache", action="store_true", help="compile everything afresh")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``defcorn-demo``: mistakes in the options or the command exit with status 2 and a one-line error,
+    before any model loads (or, for a command that names no object of the scene, once the scene is drawn)."""
+    from defcorn_agent.cli import usage_error, user_errors
+
     parser = build_parser()
     args = parser.parse_args(argv)
     config = DemoConfig(out=args.out, seed=args.seed, scene=args.scene, views=args.views, command=args.command,
@@ -470,8 +544,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_config(config)
     except DemoError as exc:
-        parser.error(str(exc))
-    summary = run_demo(config)
+        usage_error(parser.prog, str(exc))
+    try:
+        summary = run_demo(config)
+    except user_errors() as exc:
+        usage_error(parser.prog, str(exc))
     success = summary["episode"]["success"]
     why = summary["why"]
     print(f"{summary['plan']['command']} -> {'SUCCEEDED' if success else 'FAILED'}{f' ({why})' if why else ''} in "

@@ -76,17 +76,35 @@ def test_pairs_cli_writes_a_dataset_and_reports_its_balance(tmp_path, capsys):
         cli.main(["pairs", "--out", str(out), "--shards", "2", "--shard-size", "6", "--batch-size", "4"])
 
 
-def test_resuming_with_other_settings_is_refused(tmp_path):
+def test_resuming_with_other_settings_is_refused(tmp_path, capsys):
     args = ["scenes", "--out", str(tmp_path / "scenes"), "--shards", "1", "--shard-size", "1", "--image-size",
             "32x48", "--no-progress"]
     assert cli.main(args) == 0
-    with pytest.raises(DatasetError, match="another dataset"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:  # the DatasetError, as one line and exit status 2
         cli.main([*args, "--seed", "9"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.startswith("defcorn-datagen scenes: error: ") and "another dataset" in err
+    assert len(err.splitlines()) == 1
+    manifest = dataclasses.replace(load_manifest(tmp_path / "scenes"), seed=9)
+    with pytest.raises(DatasetError, match="another dataset"):  # the library call still raises the typed error
+        cli.generate_shards(tmp_path / "scenes", manifest, lambda i: {}, progress=False)
 
 
-def test_bad_arguments_are_clear_errors(capsys):
-    with pytest.raises(SystemExit):
-        cli.main(["scenes", "--out", "x", "--shards", "1", "--image-size", "64by112"])
-    assert "image size must look like 64x112" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli.main(["pairs", "--out", "x", "--shards", "0"])
+@pytest.mark.parametrize("argv, message", [
+    (["scenes", "--out", "x", "--shards", "1", "--image-size", "64by112"], "image size must look like 64x112"),
+    (["pairs", "--out", "x", "--shards", "0"], "argument --shards: must be >= 1, got 0"),
+    (["pairs", "--out", "x", "--shards", "two"], "argument --shards: expected an integer, got 'two'"),
+    (["scenes", "--out", "x", "--shards", "1", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+    (["scenes", "--out", "x", "--shards", "1", "--minutes", "-2"], "argument --minutes: must be a finite number >= 0"),
+    (["scenes", "--out", "x", "--shards", "1", "--rank", "2", "--world-size", "2"], "--rank must lie in 0..1"),
+    (["pairs", "--out", "x", "--shards", "1", "--shard-size", "6", "--batch-size", "4"], "must be a multiple of"),
+    (["clouds", "--out", "x"], "invalid choice: 'clouds'"),
+])
+def test_bad_arguments_are_clear_errors(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([str(tmp_path / a) if a == "x" else a for a in argv])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "Traceback" not in err
+    assert [line for line in err.splitlines() if "error:" in line] == [err.splitlines()[-1]] and message in err
+    assert not (tmp_path / "x").exists()  # refused before anything is written

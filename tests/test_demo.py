@@ -1,13 +1,16 @@
 """defcorn-demo: an episode from the images and an oracle one write their report folders; a failure says why and
 exits non-zero; bad options are refused before any model loads; commands are matched to the scene."""
 import json
+import shlex
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import gymnasium as gym
 import pytest
 
-from defcorn_agent.demo import DemoConfig, DemoError, check_config, failure_reason, main, run_demo, scene_command
+from defcorn_agent.demo import (DemoConfig, DemoError, build_parser, check_config, failure_reason, main, run_demo,
+                                scene_command)
 
 REPORT = ("report.md", "summary.json", "views.png", "estimate.png", "grounding.png", "outcome.png")
 
@@ -77,10 +80,46 @@ def test_failure_reasons_come_from_the_stage_or_the_held_flags():
 
 
 def test_bad_options_are_refused_before_any_model_loads(capsys):
-    for argv, message in ((["--views", "9"], "--views must lie in 2..5"), (["--objects", "0"], "--objects"),
-                          (["--estimator", "/nonexistent"], "is not a folder")):
+    for argv, message in ((["--views", "9"], "argument --views: must lie in 2..5"), (["--objects", "0"], "--objects"),
+                          (["--estimator", "/nonexistent"], "is not a folder"),
+                          (["--command", "Fetch the purple elephant."], "'elephant', which the grounding model")):
         with pytest.raises(SystemExit) as exit_info:
             main(argv + ["--no-progress"])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
     with pytest.raises(DemoError, match="--perception"):
         check_config(DemoConfig(perception="magic"))
+
+
+def test_the_command_is_parsed_and_its_words_checked_before_any_model_loads():
+    check_config(DemoConfig(command="Could you hand me the shiny red mug?"))
+    check_config(DemoConfig(command="Place the can to the left of the bowl."))
+    for command, message in (("", "empty command"), ("Fetch the elephant.", "'elephant'"),
+                             ("Move the can next to the mug.", "'next to' is not a supported relation"),
+                             ("Dance with the mug.", "none of the supported verbs")):
+        with pytest.raises(DemoError, match=message):
+            check_config(DemoConfig(command=command))
+    check_config(DemoConfig(command="Fetch the elephant.", agent=SimpleNamespace(vocabulary=None)))  # open vocabulary
+    with pytest.raises(DemoError, match="--template"):
+        check_config(DemoConfig(template="dance"))
+
+
+def test_the_help_examples_commands_fit_their_scenes():
+    """Each example of ``defcorn-demo --help`` with --command or --template runs on its scene (no model needed)."""
+    parser = build_parser()
+    examples = [shlex.split(line)[1:] for line in parser.description.splitlines() if line.startswith("  defcorn-demo")]
+    checked = 0
+    for argv in examples:
+        args = parser.parse_args(argv)
+        check_config(DemoConfig(command=args.command, template=args.template, views=args.views, scene=args.scene))
+        if args.command is None and args.template is None:
+            continue
+        env = gym.make("defcorn/PickPlace-v0", num_views=args.views, num_objects=args.objects, height=32, width=32,
+                       scene_kind=args.scene).unwrapped
+        _, info = env.reset(seed=args.seed, options={"template": args.template} if args.template else None)
+        if args.command is not None:
+            scene_command(args.command, info)
+        else:
+            assert info["command"]["template"] == args.template
+        env.close()
+        checked += 1
+    assert checked >= 2
