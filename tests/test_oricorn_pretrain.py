@@ -178,10 +178,12 @@ def test_training_log_accumulates_over_runs_and_reads_older_folders(tmp_path):
     write_log(tmp_path / "new", log)
     assert read_log(tmp_path / "new") == log and read_log(tmp_path / "old") is None
     assert start_log(None)["runs"] == []
-    # The shipped weights carry the log of their one run (MODEL_CARD.md): 4.5 GPU minutes, 792 steps of 256 pairs.
+    # The shipped weights carry the log of their two runs (MODEL_CARD.md): 4.5 + 6.0 GPU minutes, 792 + 3,121
+    # steps of 256 pairs; the second began with a fresh optimiser, whose step the weights' meta holds.
     shipped = start_log(SHIPPED_WEIGHTS)
-    assert shipped["total"] == {"steps": 792, "pairs": 202_752, "gpu_minutes": 4.5, "gpu_minutes_complete": True}
-    assert shipped["total"]["steps"] == load_meta(SHIPPED_WEIGHTS)["step"]
+    assert [run["steps"] for run in shipped["runs"]] == [792, 3121]
+    assert shipped["total"] == {"steps": 3913, "pairs": 1_001_728, "gpu_minutes": 10.503, "gpu_minutes_complete": True}
+    assert shipped["runs"][-1]["last_step"] == load_meta(SHIPPED_WEIGHTS)["step"]
 
 
 def test_warmup_scales_the_first_updates(trained, tmp_path):
