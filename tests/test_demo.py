@@ -123,3 +123,13 @@ def test_the_help_examples_commands_fit_their_scenes():
         env.close()
         checked += 1
     assert checked >= 2
+
+
+@pytest.mark.slow
+def test_the_default_episode_succeeds_with_oracle_states(tmp_path):
+    """The README's headline case, with the default agent: seed 0, "Move the bottle to the right of the pink
+    camera.", ground-truth states. A change that breaks it fails here."""
+    summary = run_demo(DemoConfig(out=tmp_path / "demo", oracle=True, cache_dir=None, progress=False))
+    assert summary["plan"]["command"] == "Move the bottle to the right of the pink camera."
+    assert summary["plan"]["ok"], summary["plan"]["failure"]
+    assert summary["episode"]["success"], summary["why"]
