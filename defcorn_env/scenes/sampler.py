@@ -31,21 +31,27 @@ def _place_objects(rng, surfaces, num_objects, split, categories, max_tries=60) 
         asset = build_object(spec)
         height = float(asset.mesh.vertices[:, 2].max())
         radius = _footprint_radius(asset)
-        s = int(rng.integers(len(surfaces)))
-        surface = surfaces[s]
-        if height + _TOP_CLEARANCE > surface.clearance:
-            continue
-        lo = np.array(surface.min_xy) + radius
-        hi = np.array(surface.max_xy) - radius
-        if np.any(lo >= hi):
-            continue
-        xy = rng.uniform(lo, hi)
-        if any(p.surface == s and np.linalg.norm(xy - q) < radius + r + _GAP for p, q, r in placed):
-            continue
-        pos = (float(xy[0]), float(xy[1]), float(surface.height + 0.002))
-        quat = tuple(float(v) for v in yaw_quat(rng.uniform(-np.pi, np.pi)))
-        placed.append((PlacedObject(spec, pos, quat, s), xy, radius))
+        spot = _free_spot(rng, surfaces, int(rng.integers(len(surfaces))), spec, height, radius, placed)
+        if spot is not None:
+            placed.append(spot)
     return tuple(p for p, _, _ in placed)
+
+
+def _free_spot(rng, surfaces, s: int, spec: ObjectSpec, height: float, radius: float,
+               placed: list[tuple[PlacedObject, np.ndarray, float]]) -> tuple[PlacedObject, np.ndarray, float] | None:
+    """``spec`` (its height and footprint radius in m) at a random spot of surface ``s`` clear of the ``placed``
+    ones, with a random yaw: (placed object, xy, radius), or None where it does not fit there (no draw made)."""
+    surface = surfaces[s]
+    lo = np.array(surface.min_xy) + radius
+    hi = np.array(surface.max_xy) - radius
+    if height + _TOP_CLEARANCE > surface.clearance or np.any(lo >= hi):
+        return None
+    xy = rng.uniform(lo, hi)
+    if any(p.surface == s and np.linalg.norm(xy - q) < radius + r + _GAP for p, q, r in placed):
+        return None
+    pos = (float(xy[0]), float(xy[1]), float(surface.height + 0.002))
+    quat = tuple(float(v) for v in yaw_quat(rng.uniform(-np.pi, np.pi)))
+    return PlacedObject(spec, pos, quat, s), xy, radius
 
 
 def _place_given(rng, surfaces, specs: Sequence[ObjectSpec], max_tries=60) -> tuple[PlacedObject, ...]:
@@ -60,20 +66,11 @@ def _place_given(rng, surfaces, specs: Sequence[ObjectSpec], max_tries=60) -> tu
         height = float(asset.mesh.vertices[:, 2].max())
         radius = _footprint_radius(asset)
         for _ in range(max_tries):
-            s = int(rng.integers(len(surfaces)))
-            surface = surfaces[s]
-            lo = np.array(surface.min_xy) + radius
-            hi = np.array(surface.max_xy) - radius
-            if height + _TOP_CLEARANCE > surface.clearance or np.any(lo >= hi):
-                continue
-            xy = rng.uniform(lo, hi)
-            if any(p.surface == s and np.linalg.norm(xy - q) < radius + r + _GAP for p, q, r in placed):
-                continue
-            pos = (float(xy[0]), float(xy[1]), float(surface.height + 0.002))
-            quat = tuple(float(v) for v in yaw_quat(rng.uniform(-np.pi, np.pi)))
-            placed.append((PlacedObject(spec, pos, quat, s), xy, radius))
-            order.append(int(k))
-            break
+            spot = _free_spot(rng, surfaces, int(rng.integers(len(surfaces))), spec, height, radius, placed)
+            if spot is not None:
+                placed.append(spot)
+                order.append(int(k))
+                break
     return tuple(placed[i][0] for i in np.argsort(order))
 
 
