@@ -171,6 +171,8 @@ def test_open_gripper_occupancy_check_tells_between_from_inside(can_on_table):
 def test_oracle_grasp_holds_a_can_through_the_lift():
     import gymnasium as gym
 
+    from defcorn_agent.agent import AgentConfig
+
     from defcorn_agent.planning.ik import PandaIK
     from defcorn_agent.planning.latent_robot import build_latent_robot
     from defcorn_agent.planning.scene import scene_obstacles
@@ -182,9 +184,10 @@ def test_oracle_grasp_holds_a_can_through_the_lift():
     objects = true_objects(info["object_specs"], info["object_poses"])
     obstacles = scene_obstacles(oracle_states(params, config, objects), objects.radius, None, obs["boxes"])
     latent = build_latent_robot(params, config, obs["robot_base"])
+    # the agent's grasp settings (4,096 samples, the best 128 checked): with 1,024 samples and 32 checked, the
+    # continued decoders' best-scoring grasp of this can closes beside it
     grasp = plan_grasp(params, config, latent, obstacles, [k], float(objects.radius[k]), PandaIK(obs["robot_base"]),
-                       obs["qpos"][:7], GraspConfig(num_samples=1024, chunk=1024, keep=32, check_chunk=32, lift=0.15,
-                                   clear_threshold=None))  # clear grasps first drop this can in the lift (README)
+                       obs["qpos"][:7], AgentConfig().grasp)
     stages = grasp.configurations
     env.step({"path": np.concatenate([stages["pregrasp"][None], stages["approach"]]), "gripper": 0})  # open, at rest
     _, _, _, _, info = env.step({"path": stages["grasp"][None], "gripper": 1})

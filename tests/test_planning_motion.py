@@ -108,7 +108,9 @@ def test_latent_plan_is_collision_free_in_mujoco(shelf):
     centres, halves = split_boxes(obs[OBS_BOXES])
     obstacles = make_obstacles(oracle_states(params, config, objects), objects.radius, box_centers=centres,
                                box_halves=halves, max_objects=7, max_solids=9)
-    checker = CollisionChecker(params, config, build_latent_robot(params, config, env.scene.robot_base), obstacles)
+    # the agent's threshold (AgentConfig.collision_threshold, -1): at 0 the plan grazes the shelf by 2.6 mm here
+    checker = CollisionChecker(params, config, build_latent_robot(params, config, env.scene.robot_base), obstacles,
+                               threshold=-1.0)
     plan = plan_motion(checker, obs["qpos"][:7], obs[OBS_GOAL_QPOS], MotionConfig(seed=0))
     _, reward, _, _, info = env.step({"path": plan.action()})
     print("latent plan:", info["report"], f"{plan.seconds:.2f} s, {plan.checked} configurations checked")
