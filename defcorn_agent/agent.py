@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from defcorn_agent.grounding.clip import load_clip
-from defcorn_agent.grounding.commands import CommandError, ParsedCommand, check_vocabulary, parse_command
+from defcorn_agent.grounding.commands import VOCABULARY, CommandError, ParsedCommand, check_vocabulary, parse_command
 from defcorn_agent.grounding.ground import GroundedCommand, GroundingConfig, GroundingError, ground_command
 from defcorn_agent.perception import Hypotheses, NothingSeenError, Perception, PerceptionConfig
 from defcorn_agent.planning.collision import MOVING_LINKS, CollisionChecker
@@ -51,11 +51,8 @@ from defcorn_agent.planning.orion import OrionChecker
 from defcorn_agent.planning.place import PlaceConfig, PlacementCandidate, plan_placements, reach_order
 from defcorn_agent.planning.scene import scene_obstacles, support_height
 from defcorn_env import conventions as C
-from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
 from defcorn_env.tasks.pick_place import FORWARD
 
-VOCABULARY = tuple(CATEGORIES) + tuple(COLOURS) + tuple(MATERIALS)
-"""The words of the shipped CLIP's captions: object phrases are made of these."""
 STAGES = ("estimation", "grounding", "grasp", "placement", "motion")
 ON_FAILURE = ("hold", "raise")
 CHECKERS = ("latent", "orion")

@@ -36,6 +36,7 @@ import defcorn_env  # noqa: E402,F401  (MUJOCO_GL before mujoco)
 import numpy as np  # noqa: E402
 
 from defcorn_agent.errors import DefcornAgentError  # noqa: E402
+from defcorn_agent.grounding.commands import VOCABULARY  # noqa: E402
 
 if TYPE_CHECKING:
     from defcorn_agent.agent import AgentConfig
@@ -191,14 +192,6 @@ PERCEPTION_METHODS = ("hull", "def", "hull+def")
 """``defcorn_agent.perception.METHODS`` (that module imports JAX; tests/test_cli.py checks that they agree)."""
 
 
-def default_vocabulary() -> tuple[str, ...]:
-    """The words of the default agent's object phrases, ``defcorn_agent.agent.VOCABULARY`` (that module imports
-    JAX, torch and open_clip; tests/test_cli.py checks that they agree)."""
-    from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
-
-    return tuple(CATEGORIES) + tuple(COLOURS) + tuple(MATERIALS)
-
-
 def check_config(config: DemoConfig) -> None:
     """DemoError for options no episode can run with, before any model loads: nothing here imports JAX,
     torch or open_clip. ``config.command`` is parsed and its object words checked against the agent's
@@ -223,7 +216,7 @@ def check_config(config: DemoConfig) -> None:
     if config.estimator is not None and not Path(config.estimator).is_dir():
         raise DemoError(f"--estimator {config.estimator} is not a folder")
     if config.command is not None:
-        vocabulary = default_vocabulary() if config.agent is None else config.agent.vocabulary
+        vocabulary = VOCABULARY if config.agent is None else config.agent.vocabulary
         try:
             parsed = parse_command(config.command)
             if vocabulary is not None:
@@ -493,7 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     from defcorn_env.scenes import MAX_OBJECTS, SCENE_KINDS
     from defcorn_env.tasks.commands import TEMPLATES
 
-    words = textwrap.fill(", ".join(default_vocabulary()), 100)
+    words = textwrap.fill(", ".join(VOCABULARY), 100)
     parser = argparse.ArgumentParser(prog="defcorn-demo", description=DESCRIPTION.format(words=words),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     d = DemoConfig()

@@ -2,7 +2,6 @@
 each tool and command has its own description, whose examples parse and need nothing a fresh clone lacks;
 mistakes exit with status 2 and one error line, without a traceback, before JAX, torch or open_clip load."""
 import argparse
-import ast
 import json
 import shlex
 import subprocess
@@ -100,16 +99,14 @@ def test_examples_parse_and_need_nothing_a_fresh_clone_lacks(parsers):
 
 
 def test_the_demos_constants_are_the_agents():
-    """The demo checks options with copies of constants whose modules import JAX / torch."""
+    """The demo checks options with the agent's vocabulary and a copy of the perception methods (that module imports JAX)."""
     from defcorn_agent.perception import METHODS
     from defcorn_env import objects
 
+    from defcorn_agent.agent import AgentConfig
+
     assert demo.PERCEPTION_METHODS == METHODS
-    tree = ast.parse((REPO / "defcorn_agent" / "agent.py").read_text())
-    expression = next(node.value for node in tree.body if isinstance(node, ast.Assign)
-                      and [getattr(t, "id", None) for t in node.targets] == ["VOCABULARY"])
-    namespace = {"CATEGORIES": objects.CATEGORIES, "COLOURS": objects.COLOURS, "MATERIALS": objects.MATERIALS}
-    assert demo.default_vocabulary() == eval(compile(ast.Expression(expression), "agent.py", "eval"), namespace)
+    assert demo.VOCABULARY == AgentConfig().vocabulary == tuple(objects.CATEGORIES) + tuple(objects.COLOURS) + tuple(objects.MATERIALS)
 
 
 _PROBE = """

@@ -19,6 +19,10 @@ import re
 from dataclasses import dataclass
 
 from defcorn_agent.errors import DefcornAgentError
+from defcorn_env.objects import CATEGORIES, COLOURS, MATERIALS
+
+VOCABULARY = tuple(CATEGORIES) + tuple(COLOURS) + tuple(MATERIALS)
+"""The words of the shipped CLIP's captions: object phrases are made of these (``check_vocabulary``)."""
 
 
 class CommandError(DefcornAgentError, ValueError):
