@@ -4,7 +4,8 @@
 
 1. **command**: parsed into target / goal phrases and a relation; phrases must use words the
    grounding model knows (``CommandError`` / ``UnknownPhraseError`` otherwise, raised at once).
-2. **estimation**: H hypotheses of N oriCORN slots from the views and the furniture boxes
+2. **estimation**: H hypotheses of N oriCORN slots from the views and the furniture boxes, the robot's own
+   links (from the joints and the base) excluded
    (``perception``: by default the visual hull of the segmentation net's masks, seeded and refined;
    DEF's diffusion with ``PerceptionConfig(method="def")``), or given ones (``plan(obs, hypotheses=...)``,
    e.g. the oracle's).
@@ -45,7 +46,7 @@ from defcorn_agent.planning.collision import MOVING_LINKS, CollisionChecker
 from defcorn_agent.planning.errors import NoPlacementError, PlanningError
 from defcorn_agent.planning.grasp import Grasp, GraspConfig, plan_grasp
 from defcorn_agent.planning.ik import PandaIK, place_configurations
-from defcorn_agent.planning.latent_robot import build_latent_robot, in_hand_frame, with_attached
+from defcorn_agent.planning.latent_robot import build_latent_robot, in_hand_frame, robot_capsules, with_attached
 from defcorn_agent.planning.motion import MotionConfig, MotionPlan, interpolate_path, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
 from defcorn_agent.planning.place import PlaceConfig, PlacementCandidate, plan_placements, reach_order
@@ -244,8 +245,10 @@ class DefCornAgent:
             notify(stage)
             start = time.perf_counter()
             if hypotheses is None:
+                robot = robot_capsules(self.latent.at(np.asarray(obs[C.OBS_ROBOT_BASE], np.float32)),
+                                       obs[C.OBS_QPOS])
                 hypotheses = self.perception(obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS],
-                                             obs[C.OBS_BOXES])
+                                             obs[C.OBS_BOXES], exclude=robot)
             plan.hypotheses = hypotheses
             plan.times[stage] = hypotheses.seconds
             for stage in STAGES[1:STAGES.index(until or STAGES[-1]) + 1]:

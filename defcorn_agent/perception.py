@@ -253,10 +253,13 @@ class Perception:
         return tuple(self.config.image_size)
 
     def __call__(self, images, intrinsics, extrinsics, boxes=None, key: jax.Array | None = None,
-                 foreground: np.ndarray | None = None, boundary: np.ndarray | None = None) -> Hypotheses:
+                 foreground: np.ndarray | None = None, boundary: np.ndarray | None = None,
+                 exclude: tuple[np.ndarray, np.ndarray] | None = None) -> Hypotheses:
         """Hypotheses (H, N) from views (V, H, W, 3) uint8 with intrinsics (V, 4), extrinsics (V, 4, 4) and the
         furniture boxes (P, 6) (``obs["boxes"]``; the hull methods need them). ``foreground`` / ``boundary``
-        (V, H', W') probabilities at ``image_size`` replace the segmentation net's (e.g. true masks)."""
+        (V, H', W') probabilities at ``image_size`` replace the segmentation net's (e.g. true masks).
+        ``exclude``: capsules (segments (S, 2, 3), radii (S,), m) that hold no object, e.g. the robot's links
+        (``planning.latent_robot.robot_capsules``): the hull methods carve nothing there."""
         start = time.perf_counter()
         cfg = self.config
         images, intrinsics, extrinsics = validate_views(images, intrinsics, extrinsics, boxes)
@@ -270,7 +273,7 @@ class Perception:
             states, mask, scores, confidence, target = self._def(rgb, intr, extrinsics, key)
         else:
             states, mask, scores, confidence, target = self._from_seeds(
-                rgb, intr, extrinsics, np.asarray(boxes, np.float32), key, foreground, boundary)
+                rgb, intr, extrinsics, np.asarray(boxes, np.float32), key, foreground, boundary, exclude)
         states = jax.block_until_ready(states)
         return Hypotheses(states, state_radius(states), np.asarray(mask), np.asarray(scores), cfg.method,
                           time.perf_counter() - start, np.asarray(confidence),
@@ -292,7 +295,7 @@ class Perception:
         fg, boundary = _segment(params, jnp.asarray(rgb), config)
         return np.asarray(fg), np.asarray(boundary)
 
-    def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary):
+    def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary, exclude):
         from defcorn_agent.estimator.hull import blobs, hull_objects, visual_hull
         from defcorn_agent.estimator.seeds import seed_states
 
@@ -305,7 +308,7 @@ class Perception:
                                    "(are objects in sight?)")
         view_mask = np.ones(len(rgb), bool)
         hull = visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, cfg.voxel, cfg.hull_threshold,
-                           cfg.min_views)
+                           cfg.min_views, exclude=exclude)
         objects = hull_objects(hull, blobs(foreground, boundary, cfg.hull_threshold), extrinsics[:, :3, 3],
                                cfg.min_voxels)
         if not objects:

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from defcorn_agent.estimator.config import EstimatorInputError
-from defcorn_agent.estimator.hull import (EmptyWorkspaceError, blobs, hull_objects, support_boxes, visual_hull,
-                                          workspace_grid)
+from defcorn_agent.estimator.hull import (EmptyWorkspaceError, blobs, hull_objects, in_capsules, support_boxes,
+                                          visual_hull, workspace_grid)
 from defcorn_env import conventions as C
 
 TABLE = np.array([[0.0, 0.0, 0.68, 0.4, 0.4, 0.02],      # a table top: its surface at z = 0.70
@@ -69,6 +69,23 @@ def test_hull_finds_two_boxes_at_their_centres():
     centres = np.array([o.points.mean(0) for o in objects])
     errors = np.linalg.norm(centres[:, None] - OBJECTS[None, :, :3], axis=-1).min(axis=1)
     assert errors.max() < 0.015, errors
+
+
+def test_an_excluded_capsule_carves_nothing():
+    # the first box stands inside a capsule (the robot's link, say): only the second is found
+    box = OBJECTS[0]
+    capsule = (np.array([[box[:3] - [0, 0, 0.05], box[:3] + [0, 0, 0.05]]]), np.array([0.045]))
+    fg = (_instances(OBJECTS, CAMERAS) > 0).astype(np.float32)
+    intr, extr = np.stack([c[0] for c in CAMERAS]), np.stack([c[1] for c in CAMERAS])
+    hull = visual_hull(fg, intr, extr, np.ones(len(CAMERAS), bool), TABLE, exclude=capsule)
+    objects = hull_objects(hull, blobs(fg), extr[:, :3, 3])
+    assert len(objects) == 1
+    assert np.linalg.norm(objects[0].points.mean(0) - OBJECTS[1, :3]) < 0.015
+    grid = workspace_grid(TABLE)
+    near = grid.centres(np.argwhere(in_capsules(grid, *capsule)))
+    assert len(near) and np.abs(near[:, :2] - box[:2]).max() <= 0.045 + 0.01 + 1e-6
+    with pytest.raises(EstimatorInputError, match="exclude"):
+        in_capsules(grid, np.full((1, 2, 3), np.nan), [0.1])
 
 
 def test_touching_boxes_are_split_along_the_instance_boundaries_of_a_view():

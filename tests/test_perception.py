@@ -103,3 +103,25 @@ def test_bad_views_are_typed_errors(oricorn, scene):
         perception(images, intrinsics, extrinsics, boxes, foreground=np.zeros_like(scene["foreground"]))
     with pytest.raises(ValueError, match="method"):
         PerceptionConfig(method="magic")
+
+
+def test_the_robot_seen_in_the_views_is_not_an_object(oricorn):
+    # PickPlace-v0 seed 211: the shipped segmentation marks the Panda's base as foreground, and the hull then
+    # holds a 17 cm "object" at the robot (its arm's approaches collided with it); the robot's capsules,
+    # from the observation's joints and base, carve nothing
+    import gymnasium as gym
+
+    from defcorn_agent.planning.latent_robot import build_latent_robot, robot_capsules
+    from defcorn_env import conventions as C
+
+    env = gym.make("defcorn/PickPlace-v0", num_views=3, height=64, width=112, scene_kind="table")
+    obs, _ = env.reset(seed=211)
+    env.close()
+    perception = Perception(*oricorn, PerceptionConfig())
+    views = obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS], obs[C.OBS_BOXES]
+    base = obs[C.OBS_ROBOT_BASE]
+    at_robot = lambda hyp: np.linalg.norm(np.asarray(hyp.states.c[0])[hyp.mask[0], :2] - base[:2], axis=1) < 0.15  # noqa: E731
+    assert at_robot(perception(*views)).any()   # the premise: without the exclusion, the robot is taken for one
+    capsules = robot_capsules(build_latent_robot(*oricorn).at(base), obs[C.OBS_QPOS])
+    hyp = perception(*views, exclude=capsules)
+    assert not at_robot(hyp).any() and hyp.mask[0].sum() >= 2

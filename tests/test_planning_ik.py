@@ -36,6 +36,24 @@ def test_reaches_poses_of_random_configurations(ik):
         _assert_at(ik, ik.solve(target, robot.HOME_QPOS), target)
 
 
+def test_a_solve_does_not_depend_on_earlier_solves(ik):
+    lo, hi = robot.arm_joint_ranges().T
+    rng = np.random.default_rng(3)
+    targets = [ik.fk(rng.uniform(lo, hi)) for _ in range(8)]
+    needs_restarts = []
+    for target in targets:
+        try:
+            ik.solve(target, robot.HOME_QPOS, restarts=0)
+        except IKError:
+            needs_restarts.append(target)
+    assert needs_restarts  # the restarts' random seeds are what is tested
+    fresh = [PandaIK((0.0, 0.0, 0.4)).solve(t, robot.HOME_QPOS) for t in needs_restarts]
+    for target in targets:  # the shared solver has solved other problems in between
+        ik.solve(target, robot.HOME_QPOS)
+    for target, q in zip(needs_restarts, fresh):
+        np.testing.assert_array_equal(ik.solve(target, robot.HOME_QPOS), q)
+
+
 def test_unreachable_targets_raise(ik):
     far = pose(DOWN, [1.6, 0.0, 0.5])
     with pytest.raises(IKError, match="unreachable"):

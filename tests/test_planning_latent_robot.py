@@ -11,7 +11,7 @@ from defcorn_agent.oricorn.config import small_config
 from defcorn_agent.oricorn.model import encode, init_params
 from defcorn_agent.planning.latent_robot import (
     LINK_NAMES, build_latent_robot, chain_body_names, forward_kinematics, link_geometry, link_states_batch,
-    panda_kinematics,
+    panda_kinematics, robot_capsules,
 )
 from defcorn_env import robot
 
@@ -64,3 +64,22 @@ def test_link_states_are_the_encoding_of_the_moved_links(mujoco_panda):
         direct = encode(params, as_world(points[i]), as_world(centroids[i]), as_world(reps[i]), config)
         scale = float(jnp.abs(direct.z).max())
         np.testing.assert_allclose(np.asarray(states.z[i]), np.asarray(direct.z), atol=2e-3 * scale)
+
+
+def test_robot_capsules_hold_the_links_where_mujoco_puts_them(mujoco_panda):
+    model, data = mujoco_panda
+    config = small_config()
+    latent = build_latent_robot(init_params(jax.random.PRNGKey(0), config), config, BASE)
+    q = np.array([0.4, -0.3, 0.2, -2.0, 0.5, 1.2, -0.6])
+    segments, radii = robot_capsules(latent, np.concatenate([q, [0.04, 0.04]]))   # an observation's qpos (9,)
+    assert segments.shape == (len(LINK_NAMES), 2, 3) and radii.shape == (len(LINK_NAMES),)
+    points = link_geometry()[0]
+    data.qpos[:7] = q
+    mujoco.mj_kinematics(model, data)
+    for i, body in enumerate([f"panda0_link{i}" for i in range(8)] + [robot.HAND_BODY]):
+        b = model.body(body).id
+        world = np.asarray(points[i]) @ data.xmat[b].reshape(3, 3).T + data.xpos[b]
+        a, ab = segments[i, 0], segments[i, 1] - segments[i, 0]
+        t = np.clip((world - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+        distance = np.linalg.norm(world - (a + t[:, None] * ab), axis=1)
+        assert distance.max() <= radii[i] + 1e-4, (body, distance.max(), radii[i])

@@ -2,10 +2,13 @@
 
 1. ``workspace_grid``: a voxel grid over the free space above the support surfaces among the known
    furniture boxes (thin, wide boxes: the table top, the shelf boards), up to ``max_height`` or the
-   next box above; voxels inside any box are not admissible (nothing below a support surface).
+   next box above; voxels inside any box are not admissible (nothing below a support surface), nor
+   voxels inside given capsules that hold no object (the robot's links).
 2. ``carve`` (jitted): each admissible voxel centre is projected into every view. A view *sees* it if
    the view is valid, the centre lies in front of the camera and inside the image, and no furniture
-   box is hit first along the ray (furniture occludes, it does not carve). A voxel is occupied iff at
+   box is hit first along the ray (furniture occludes, it does not carve), and its pixel is not one of
+   the robot's (its line of sight misses the given capsules: a segmentation that takes the robot for an
+   object says nothing of what lies in front of it or behind it). A voxel is occupied iff at
    least ``min_views`` views see it and every view that sees it has foreground probability
    > ``threshold`` at its pixel. ``visual_hull`` carves coarse to fine.
 3. ``hull_objects`` (host): 26-connected components of the occupied voxels; a component is split
@@ -34,6 +37,7 @@ from defcorn_agent.estimator.model import project_points
 SUPPORT_MAX_HALF_THICKNESS = 0.03  # m: boxes at most this thick (half) and ...
 SUPPORT_MIN_HALF_WIDTH = 0.08      # m: ... at least this wide (half, both ways) are support surfaces
 _NEAR = 1e-2                       # m: voxel centres nearer to a camera plane are not seen by it
+_FAR = 10.0                        # m: a line of sight ends here
 
 
 class EmptyWorkspaceError(EstimatorInputError):
@@ -119,6 +123,37 @@ def _workspace_grid(box_bytes: bytes, voxel: float, max_height: float) -> VoxelG
     return VoxelGrid(origin.astype(np.float32), float(voxel), admissible)
 
 
+def _capsules(segments, radii) -> tuple[np.ndarray, np.ndarray]:
+    """Capsules as float32 segments (S, 2, 3) and radii (S,); EstimatorInputError unless finite and matching."""
+    segments = np.asarray(segments, np.float32).reshape(-1, 2, 3)
+    radii = np.asarray(radii, np.float32).reshape(-1)
+    if len(segments) != len(radii) or not (np.all(np.isfinite(segments)) and np.all(np.isfinite(radii))):
+        raise EstimatorInputError(f"exclude needs finite segments (S, 2, 3) and radii (S,), got {segments.shape} "
+                                  f"and {radii.shape}")
+    return segments, radii
+
+
+def in_capsules(grid: VoxelGrid, segments, radii) -> np.ndarray:
+    """(X, Y, Z) bool: the admissible voxels of ``grid`` whose centres lie within radius + one voxel of any
+    capsule (segments (S, 2, 3), radii (S,), metres)."""
+    segments, radii = _capsules(segments, radii)
+    reach = radii.max(initial=0.0) + grid.voxel
+    index = np.argwhere(grid.admissible)
+    points = grid.centres(index)
+    ends = segments.reshape(-1, 3)
+    box = np.all((points >= ends.min(0) - reach) & (points <= ends.max(0) + reach), axis=1)
+    index, points = index[box], points[box]
+    a, ab = segments[:, 0], segments[:, 1] - segments[:, 0]                            # (S, 3)
+    out = np.zeros(grid.shape, bool)
+    for lo in range(0, len(points), 65536):
+        x = points[lo:lo + 65536, None]                                                # (n, 1, 3)
+        t = np.clip(np.sum((x - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        dist = np.linalg.norm(x - (a + t[..., None] * ab), axis=-1)                   # (n, S)
+        near = np.any(dist <= radii + grid.voxel, axis=1)
+        out[tuple(index[lo:lo + 65536][near].T)] = True
+    return out
+
+
 def _ray_box_entry(origin: jax.Array, dirs: jax.Array, centres: jax.Array, halves: jax.Array) -> jax.Array:
     """Distance (Q, P) along unit rays origin (3,) + s dirs (Q, 3) at which each box (P, 3), (P, 3) is first
     hit (slab test); inf where missed or behind the origin. Zero-size boxes (padding) are never hit."""
@@ -129,6 +164,22 @@ def _ray_box_entry(origin: jax.Array, dirs: jax.Array, centres: jax.Array, halve
     far = jnp.min(jnp.maximum(t0, t1), axis=-1)
     hit = (far >= jnp.maximum(near, 0.0)) & jnp.all(halves > 0, axis=-1)[None]
     return jnp.where(hit, jnp.maximum(near, 0.0), jnp.inf)
+
+
+def segment_distances(p0: jax.Array, p1: jax.Array, q0: jax.Array, q1: jax.Array) -> jax.Array:
+    """Shortest distances (Q, S) between the segments p0 -> p1 (Q, 3) and q0 -> q1 (S, 3) (Ericson's closest
+    points of two segments, clamped; degenerate segments are points)."""
+    d1, d2 = (p1 - p0)[:, None], (q1 - q0)[None]                                      # (Q, 1, 3), (1, S, 3)
+    r = p0[:, None] - q0[None]
+    a, e = jnp.sum(d1 * d1, -1), jnp.sum(d2 * d2, -1)
+    b, c, f = jnp.sum(d1 * d2, -1), jnp.sum(d1 * r, -1), jnp.sum(d2 * r, -1)
+    denom = a * e - b * b
+    s = jnp.where(denom > 1e-12, jnp.clip((b * f - c * e) / jnp.maximum(denom, 1e-12), 0.0, 1.0), 0.0)
+    t = (b * s + f) / jnp.maximum(e, 1e-12)
+    s = jnp.where(t < 0, jnp.clip(-c / jnp.maximum(a, 1e-12), 0.0, 1.0),
+                  jnp.where(t > 1, jnp.clip((b - c) / jnp.maximum(a, 1e-12), 0.0, 1.0), s))
+    t = jnp.clip(t, 0.0, 1.0)
+    return jnp.linalg.norm(p0[:, None] + s[..., None] * d1 - q0[None] - t[..., None] * d2, axis=-1)
 
 
 class Carving(NamedTuple):
@@ -153,11 +204,12 @@ class Hull(NamedTuple):
 @functools.partial(jax.jit, static_argnames=("min_views",))
 def carve(foreground: jax.Array, intrinsics: jax.Array, extrinsics: jax.Array, view_mask: jax.Array,
           points: jax.Array, box_centres: jax.Array, box_halves: jax.Array, threshold: float = 0.5,
-          min_views: int = 2) -> Carving:
+          min_views: int = 2, capsules: jax.Array | None = None, capsule_radii: jax.Array | None = None) -> Carving:
     """The visual hull at voxel centres ``points`` (Q, 3) (module docstring, step 2).
 
     foreground (V, H, W) probabilities; intrinsics (V, 4); extrinsics (V, 4, 4); view_mask (V,) bool;
-    the furniture boxes that occlude: centres (P, 3), half-sizes (P, 3) (zero rows ignored).
+    the furniture boxes that occlude: centres (P, 3), half-sizes (P, 3) (zero rows ignored); capsules
+    (S, 2, 3) with radii (S,) hide the voxels on every line of sight through them, in front of them too.
     """
     height, width = foreground.shape[1:]
 
@@ -170,6 +222,10 @@ def carve(foreground: jax.Array, intrinsics: jax.Array, extrinsics: jax.Array, v
         distance = jnp.linalg.norm(offset, axis=-1)
         entry = _ray_box_entry(origin, offset / distance[:, None], box_centres, box_halves)
         occluded = jnp.any(entry < distance[:, None] - 1e-3, axis=-1)
+        if capsules is not None:  # the whole line of sight, beyond the voxel too (module docstring)
+            far = origin + offset / distance[:, None] * _FAR
+            sight = segment_distances(jnp.broadcast_to(origin, points.shape), far, capsules[:, 0], capsules[:, 1])
+            occluded |= jnp.any(sight < capsule_radii[None], axis=-1)
         seen = valid & inside & ~occluded
         pixel = jnp.where(seen, row * width + col, -1)
         fg = mask.reshape(-1)[jnp.clip(pixel, 0)] > threshold
@@ -186,28 +242,38 @@ def _bucket(count: int) -> int:
     return max(4096, 1 << int(np.ceil(np.log2(max(count, 1)))))
 
 
-def _carve_rows(foreground, intrinsics, extrinsics, view_mask, points, boxes, threshold, min_views) -> Carving:
-    """``carve`` of points (Q, 3) padded to a bucket (pad rows lie far below the world: never seen)."""
+def _carve_rows(foreground, intrinsics, extrinsics, view_mask, points, boxes, threshold, min_views,
+                exclude=None) -> Carving:
+    """``carve`` of points (Q, 3) padded to a bucket (pad rows lie far below the world: never seen); ``exclude``
+    None or occluding capsules (segments (S, 2, 3), radii (S,))."""
     count = len(points)
     padded = np.full((_bucket(count), 3), -1e3, np.float32)
     padded[:count] = points
     used = boxes[np.any(boxes[:, 3:] > 0, axis=1)]
-    out = carve(foreground, intrinsics, extrinsics, view_mask, padded, used[:, :3], used[:, 3:], threshold, min_views)
+    capsules, radii = (None, None) if exclude is None else exclude
+    out = carve(foreground, intrinsics, extrinsics, view_mask, padded, used[:, :3], used[:, 3:], threshold, min_views,
+                capsules, radii)
     return Carving(*(np.asarray(x)[:count] for x in out))
 
 
 def visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, voxel: float = 0.01, threshold: float = 0.5,
-                min_views: int = 2, max_height: float = 0.30) -> Hull:
+                min_views: int = 2, max_height: float = 0.30, exclude=None) -> Hull:
     """The visual hull (module docstring) on a ``voxel`` grid over ``workspace_grid(boxes)``, coarse to fine:
     first on voxels twice the size against masks max-pooled over 3 x 3 pixels (conservative), then on
     the fine voxels within one coarse voxel of an occupied one.
 
     foreground (V, H, W) probabilities; intrinsics (V, 4); extrinsics (V, 4, 4); view_mask (V,) bool;
-    boxes (P, 6) furniture centres + half-sizes. EmptyWorkspaceError if no voxel is seen by min_views views.
+    boxes (P, 6) furniture centres + half-sizes; ``exclude``: None or capsules (segments (S, 2, 3),
+    radii (S,)) known to hold no object (the robot): voxels within a voxel of them are not carved, and they
+    occlude like the furniture.
+    EmptyWorkspaceError if no voxel is seen by min_views views.
     """
     foreground = np.asarray(foreground, np.float32)
     boxes = np.asarray(boxes, np.float32).reshape(-1, 6)
     grid = workspace_grid(boxes, voxel, max_height)
+    if exclude is not None:
+        exclude = _capsules(*exclude)
+        grid = grid._replace(admissible=grid.admissible & ~in_capsules(grid, *exclude))
     shape = np.array(grid.shape)
     even = -(-shape // 2) * 2
     admissible = np.zeros(tuple(even), bool)
@@ -216,7 +282,7 @@ def visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, voxel: flo
     coarse = np.argwhere(coarse_admissible)
     coarse_points = (grid.origin + (coarse * 2 + 0.5) * voxel).astype(np.float32)
     pooled = ndimage.maximum_filter(foreground, size=(1, 3, 3))
-    rough = _carve_rows(pooled, intrinsics, extrinsics, view_mask, coarse_points, boxes, threshold, min_views)
+    rough = _carve_rows(pooled, intrinsics, extrinsics, view_mask, coarse_points, boxes, threshold, min_views, exclude)
     if not rough.seen.sum(axis=1).max(initial=0) >= min_views:
         raise EmptyWorkspaceError(f"no voxel of the workspace is seen by {min_views} views: do the cameras look at "
                                   "the furniture?")
@@ -225,7 +291,8 @@ def visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, voxel: flo
     volume = ndimage.binary_dilation(volume, structure=np.ones((3, 3, 3)))
     volume = volume.repeat(2, 0).repeat(2, 1).repeat(2, 2)[:shape[0], :shape[1], :shape[2]]
     index = np.argwhere(volume & grid.admissible)
-    out = _carve_rows(foreground, intrinsics, extrinsics, view_mask, grid.centres(index), boxes, threshold, min_views)
+    out = _carve_rows(foreground, intrinsics, extrinsics, view_mask, grid.centres(index), boxes, threshold, min_views,
+                      exclude)
     return Hull(grid, index, out.occupied, out.pixel, foreground.shape[1:])
 
 
@@ -411,4 +478,4 @@ def _drop_phantoms(parts: list[np.ndarray], pixel: np.ndarray, image_size: tuple
 
 
 __all__ = ["Carving", "EmptyWorkspaceError", "Hull", "HullObject", "VoxelGrid", "blobs", "carve", "hull_objects",
-           "support_boxes", "visual_hull", "workspace_grid"]
+           "in_capsules", "support_boxes", "visual_hull", "workspace_grid"]

@@ -29,7 +29,7 @@ from defcorn_agent.planning.collision import CollisionChecker
 from defcorn_agent.planning.errors import NoGraspError, PlanningError
 from defcorn_agent.planning.grasp import GraspConfig, plan_grasp
 from defcorn_agent.planning.ik import PandaIK
-from defcorn_agent.planning.latent_robot import build_latent_robot
+from defcorn_agent.planning.latent_robot import build_latent_robot, robot_capsules
 from defcorn_agent.planning.motion import MotionConfig, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
 from defcorn_agent.planning.scene import oracle_states, scene_obstacles, state_radius, true_objects
@@ -66,19 +66,21 @@ def oracle_fn(params, config: OricornConfig) -> StatesFn:
 
 
 def perception_fn(perception) -> StatesFn:
-    """Estimated states from the observation alone (images, cameras, furniture boxes) by a
-    ``perception.Perception`` (the hull by default, DEF with its method "def"). A scene in which it sees
-    nothing gives no object."""
+    """Estimated states from the observation alone (images, cameras, furniture boxes; the robot's links, from
+    its joints and base, excluded) by a ``perception.Perception`` (the hull by default, DEF with its method
+    "def"). A scene in which it sees nothing gives no object."""
     from defcorn_agent.perception import NothingSeenError, placeholder_states
 
     calls = [0]
+    latent = build_latent_robot(perception.oricorn_params, perception.oricorn_config)
 
     def states_fn(obs: dict, info: dict) -> SceneStates:
         calls[0] += 1
         start = time.perf_counter()
         try:
+            robot = robot_capsules(latent.at(np.asarray(obs[OBS_ROBOT_BASE], np.float32)), obs[OBS_QPOS])
             hyp = perception(obs["images"], obs["intrinsics"], obs["extrinsics"], obs[OBS_BOXES],
-                             key=jax.random.PRNGKey(perception.config.seed + calls[0]))
+                             key=jax.random.PRNGKey(perception.config.seed + calls[0]), exclude=robot)
         except NothingSeenError:  # one masked placeholder slot
             return SceneStates(placeholder_states(perception.oricorn_config), np.zeros((1, 1), np.float32),
                                np.zeros((1, 1), bool), time.perf_counter() - start)

@@ -12,6 +12,7 @@ at most ``step`` apart on the straight line.
 """
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import mink
@@ -59,7 +60,6 @@ class PandaIK:
         self.configuration = mink.Configuration(self.model)
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.joint_ranges = robot.arm_joint_ranges()
-        self._rng = np.random.default_rng(self.config.seed)
 
     def fk(self, q) -> np.ndarray:
         """(4, 4) world pose of the frame at arm joints q (7,)."""
@@ -113,8 +113,11 @@ class PandaIK:
         seed = np.clip(np.asarray(q_init, np.float64), lo, hi)
         best = (np.inf, np.inf)
         restarts = cfg.restarts if restarts is None else restarts
+        # The restarts' seeds depend on the problem alone, never on earlier calls: a plan is the same
+        # whatever was planned before it.
+        rng = np.random.default_rng([cfg.seed, zlib.crc32(target.tobytes() + seed.tobytes())])
         for attempt in range(restarts + 1):
-            start = seed if attempt == 0 else np.clip(seed + self._rng.normal(0, cfg.restart_noise, 7), lo, hi)
+            start = seed if attempt == 0 else np.clip(seed + rng.normal(0, cfg.restart_noise, 7), lo, hi)
             q, pos_err, rot_err = self._attempt(target, start, orientation)
             if pos_err <= cfg.position_tolerance and rot_err <= cfg.orientation_tolerance:
                 if np.any(q < lo - 1e-6) or np.any(q > hi + 1e-6):

@@ -172,6 +172,14 @@ def link_poses(latent: LatentRobot, q: jax.Array):
     return rots[idx], poss[idx]
 
 
+def robot_capsules(latent: LatentRobot, q) -> tuple[np.ndarray, np.ndarray]:
+    """World capsules holding the robot's links at arm joints q (7,) (the first 7 of an observation's qpos):
+    segments (L, 2, 3) and radii (L,) in metres, numpy (e.g. what perception must not take for an object)."""
+    rots, poss = link_poses(latent, jnp.asarray(np.asarray(q, np.float32).reshape(-1)[:7]))
+    segments = jnp.einsum("lij,lej->lei", rots, latent.segments) + poss[:, None]
+    return np.asarray(segments, np.float32), np.asarray(latent.capsule_radius, np.float32)
+
+
 def link_states(latent: LatentRobot, q: jax.Array) -> ObjectState:
     """The L link states in the world at q (7,) (leading (L,)); vmap over q for (Q, L)."""
     rots, poss = link_poses(latent, q)

@@ -136,6 +136,7 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
             C.OBS_QPOS: spaces.Box(-np.inf, np.inf, (9,), np.float32),
             OBS_GOAL_QPOS: spaces.Box(lo, hi, dtype=np.float32),
             OBS_BOXES: spaces.Box(-np.inf, np.inf, (MAX_BOXES, 6), np.float32),
+            C.OBS_ROBOT_BASE: spaces.Box(-np.inf, np.inf, (3,), np.float32),
         })
         self.action_space = spaces.Dict({"path": spaces.Box(np.tile(lo, (MAX_PATH, 1)), np.tile(hi, (MAX_PATH, 1)))})
         self._arm_range = arm_range
@@ -244,6 +245,7 @@ class MotionPlanEnv(SceneViewerMixin, gym.Env):
             C.OBS_QPOS: self._qpos(),
             OBS_GOAL_QPOS: self.goal.astype(np.float32),
             OBS_BOXES: box_array(self.scene),
+            C.OBS_ROBOT_BASE: np.asarray(self.scene.robot_base, np.float32),
         }
 
     def _info(self, report: PathReport | None) -> dict:
