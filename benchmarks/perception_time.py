@@ -4,7 +4,8 @@
 
 Each of the first ``--scenes`` scenes goes through both ``Perception``s once to compile (every voxel bucket
 and crop size either meets), then ``--repeats`` more times each, alternating; the JSON printed holds the
-median seconds per scene (``Hypotheses.seconds``: segmentation to states) of each and their ratio.
+median seconds per scene (``Hypotheses.seconds``: segmentation to states) of each and their ratio, and the
+median seconds of each stage (``Hypotheses.stage_seconds``).
 """
 from __future__ import annotations
 
@@ -41,15 +42,20 @@ def main(argv: list[str] | None = None) -> dict:
         scenes.append((record["rgb"][views], record["intrinsics"][views], record["extrinsics"][views],
                        box_array(SceneSpec.from_json(str(record["scene_json"])))))
     seconds = {name: [] for name in variants}
+    stages = {name: {} for name in variants}
     for repeat in range(args.repeats + 1):
         for scene in scenes:
             for name, perception in variants.items():
-                took = perception(*scene).seconds
+                hyp = perception(*scene)
                 if repeat:  # the first pass compiles
-                    seconds[name].append(took)
+                    seconds[name].append(hyp.seconds)
+                    for stage, took in hyp.stage_seconds.items():
+                        stages[name].setdefault(stage, []).append(took)
     medians = {name: float(np.median(s)) for name, s in seconds.items()}
     fit, hull = medians.values()
     result = {"scenes": len(scenes), "repeats": args.repeats, "median_s": medians, "ratio_fit_to_hull": fit / hull,
+              "median_stage_s": {name: {stage: round(float(np.median(t)), 4) for stage, t in per.items()}
+                                 for name, per in stages.items()},
               "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"}
     print(json.dumps(result, indent=1))
     return result

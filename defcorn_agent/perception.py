@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
@@ -64,7 +64,8 @@ class Hypotheses:
     mask (H, N) bool, True where a slot holds an object; scores (H,) what ranked them (refined IoU or
     mean confidence; 1 for the oracle); source one of SOURCES; seconds the estimation took;
     confidence (H, N) per slot in [0, 1] (DEF's confidence head; the hull's from the object's volume;
-    1 for the oracle); foreground (V, H', W') the foreground probabilities it matched, None for the oracle.
+    1 for the oracle); foreground (V, H', W') the foreground probabilities it matched, None for the oracle;
+    stage_seconds: wall seconds of each stage of the estimation, in order (they add up to ``seconds``).
     """
 
     states: ObjectState
@@ -75,6 +76,7 @@ class Hypotheses:
     seconds: float
     confidence: np.ndarray | None = None
     foreground: np.ndarray | None = None
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
     @property
     def count(self) -> int:
@@ -191,6 +193,20 @@ def perturbed_sets(key: jax.Array, states: ObjectState, count: int, shift: float
     return jax.vmap(rigid_correction, in_axes=(None, 0))(states, motion)
 
 
+class _Laps:
+    """Wall seconds per stage: ``lap(name, *arrays)`` waits for the arrays and closes the stage ``name``."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str, *arrays) -> None:
+        jax.block_until_ready(arrays)
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self._last
+        self._last = now
+
+
 class Perception:
     """``perception(images, intrinsics, extrinsics, boxes) -> Hypotheses`` (module docstring).
 
@@ -260,7 +276,7 @@ class Perception:
         (V, H', W') probabilities at ``image_size`` replace the segmentation net's (e.g. true masks).
         ``exclude``: capsules (segments (S, 2, 3), radii (S,), m) that hold no object, e.g. the robot's links
         (``planning.latent_robot.robot_capsules``): the hull methods carve nothing there."""
-        start = time.perf_counter()
+        start, laps = time.perf_counter(), _Laps()
         cfg = self.config
         images, intrinsics, extrinsics = validate_views(images, intrinsics, extrinsics, boxes)
         if cfg.method != "def" and boxes is None:
@@ -269,15 +285,17 @@ class Perception:
         key = jax.random.PRNGKey(cfg.seed) if key is None else key
         if foreground is not None and np.shape(foreground) != rgb.shape[:3]:
             raise PerceptionInputError(f"foreground masks are {np.shape(foreground)}, the views {rgb.shape[:3]}")
+        laps.lap("inputs")
         if cfg.method == "def":
-            states, mask, scores, confidence, target = self._def(rgb, intr, extrinsics, key)
+            states, mask, scores, confidence, target = self._def(rgb, intr, extrinsics, key, laps)
         else:
             states, mask, scores, confidence, target = self._from_seeds(
-                rgb, intr, extrinsics, np.asarray(boxes, np.float32), key, foreground, boundary, exclude)
-        states = jax.block_until_ready(states)
-        return Hypotheses(states, state_radius(states), np.asarray(mask), np.asarray(scores), cfg.method,
+                rgb, intr, extrinsics, np.asarray(boxes, np.float32), key, foreground, boundary, exclude, laps)
+        radius = state_radius(states)
+        laps.lap("ranking", states)
+        return Hypotheses(states, radius, np.asarray(mask), np.asarray(scores), cfg.method,
                           time.perf_counter() - start, np.asarray(confidence),
-                          None if target is None else np.asarray(target))
+                          None if target is None else np.asarray(target), laps.seconds)
 
     # ------------------------------------------------------------------ methods
     @functools.cached_property
@@ -295,7 +313,7 @@ class Perception:
         fg, boundary = _segment(params, jnp.asarray(rgb), config)
         return np.asarray(fg), np.asarray(boundary)
 
-    def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary, exclude):
+    def _from_seeds(self, rgb, intrinsics, extrinsics, boxes, key, foreground, boundary, exclude, laps):
         from defcorn_agent.estimator.hull import blobs, hull_objects, visual_hull
         from defcorn_agent.estimator.seeds import seed_states
 
@@ -303,14 +321,17 @@ class Perception:
         if foreground is None:
             foreground, predicted_boundary = self.segment(rgb)
             boundary = predicted_boundary if boundary is None else boundary
+            laps.lap("segmentation")
         if not np.any(foreground > cfg.hull_threshold):
             raise NothingSeenError(f"no foreground above {cfg.hull_threshold} in any view: nothing to estimate "
                                    "(are objects in sight?)")
         view_mask = np.ones(len(rgb), bool)
         hull = visual_hull(foreground, intrinsics, extrinsics, view_mask, boxes, cfg.voxel, cfg.hull_threshold,
                            cfg.min_views, exclude=exclude)
+        laps.lap("hull")
         objects = hull_objects(hull, blobs(foreground, boundary, cfg.hull_threshold), extrinsics[:, :3, 3],
                                cfg.min_voxels)
+        laps.lap("objects")
         if not objects:
             raise NothingSeenError(f"the visual hull holds no object of >= {cfg.min_volume * 1e6:g} cm³: the views' "
                                    "foreground does not meet above the furniture")
@@ -322,9 +343,11 @@ class Perception:
             fits = [None if f is None else fitted_geometry(space.library, f)
                     for f in fit_shapes(space, objects[:self.slots], cfg.voxel, foreground > cfg.hull_threshold,
                                         intrinsics, extrinsics, boxes)]
+            laps.lap("shape fit")
         seeds, mask, confidence = seed_states(self.oricorn_params, self.oricorn_config, objects, cfg.voxel,
                                               self.slots, seed=cfg.seed, shrink=cfg.hull_shrink,
                                               centre_offset=cfg.hull_centre_offset, fits=fits)
+        laps.lap("seeds", seeds)
         set_key, def_key = jax.random.split(key)
         sets = perturbed_sets(set_key, seeds, cfg.num_samples, cfg.seed_shift, cfg.seed_turn)
         if cfg.method == "hull+def":
@@ -336,28 +359,31 @@ class Perception:
                                          jnp.asarray(mask), self.estimator_config, cfg.num_samples,
                                          cfg.def_first_step)
             sets = estimate.states
+            laps.lap("diffusion", sets)
         masks = np.broadcast_to(mask, (cfg.num_samples, self.slots))
         confidence = np.broadcast_to(confidence, masks.shape)
-        return self._refine_and_rank(sets, masks, confidence, foreground, intrinsics, extrinsics, None)
+        return self._refine_and_rank(sets, masks, confidence, foreground, intrinsics, extrinsics, None, laps)
 
-    def _def(self, rgb, intrinsics, extrinsics, key):
+    def _def(self, rgb, intrinsics, extrinsics, key, laps):
         from defcorn_agent.estimator.diffusion import estimate
 
         cfg, est = self.config, self.estimator_config
         result = estimate(self.estimator_params, rgb, intrinsics, extrinsics, config=est, key=key,
                           num_samples=cfg.num_samples, threshold=cfg.threshold)
         result = result.ranked(cfg.refine_sets)
+        laps.lap("diffusion", result.states)
         foreground = None
         if cfg.refine_steps:
             from defcorn_agent.estimator.model import foreground_probability
 
             foreground = np.asarray(foreground_probability(self.estimator_params, rgb, intrinsics, extrinsics,
                                                            config=est))
+            laps.lap("segmentation")
         return self._refine_and_rank(result.states, np.asarray(result.keep), np.asarray(result.confidence),
-                                     foreground, intrinsics, extrinsics, result.set_scores())
+                                     foreground, intrinsics, extrinsics, result.set_scores(), laps)
 
     def _refine_and_rank(self, sets: ObjectState, masks: np.ndarray, confidence: np.ndarray, foreground, intrinsics,
-                         extrinsics, unrefined_scores):
+                         extrinsics, unrefined_scores, laps: _Laps):
         """The top H of B sets (B, N) by refined soft IoU against ``foreground`` (or, without refinement steps,
         by ``unrefined_scores``, None meaning set order); returns states (H, N), masks (H, N), scores (H,),
         slot confidences (H, N) and the foreground."""
@@ -374,6 +400,7 @@ class Perception:
                          stride=cfg.refine_stride, top_h=top)
             order, scores = np.asarray(out.top), np.asarray(out.iou)[np.asarray(out.top)]
             sets = jax.tree.map(lambda a, b: jnp.concatenate([a, b[:, live:]], axis=1), out.states, sets)
+            laps.lap("refinement", sets)
         else:
             base = np.arange(masks.shape[0], 0, -1, dtype=np.float32) if unrefined_scores is None else unrefined_scores
             order = np.argsort(-np.asarray(base), kind="stable")[:top]

@@ -59,6 +59,8 @@ def test_the_hull_of_the_shipped_segmentation_finds_the_objects(oricorn, scene):
     errors, kept = _errors(hyp, scene["centroids"])
     assert np.sum(errors < 0.03) >= len(errors) - 2, errors
     assert kept <= len(errors) + 2
+    assert list(hyp.stage_seconds) == ["inputs", "segmentation", "hull", "objects", "shape fit", "seeds", "ranking"]
+    assert abs(sum(hyp.stage_seconds.values()) - hyp.seconds) < 0.01 * hyp.seconds + 1e-3
 
 
 def test_refinement_from_perturbed_seeds_raises_the_mask_iou(oricorn, scene):
