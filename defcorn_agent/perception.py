@@ -405,7 +405,11 @@ class Perception:
             base = np.arange(masks.shape[0], 0, -1, dtype=np.float32) if unrefined_scores is None else unrefined_scores
             order = np.argsort(-np.asarray(base), kind="stable")[:top]
             scores = np.asarray(base)[order]
-        return jax.tree.map(lambda x: x[order], sets), masks[order], scores, confidence[order], foreground
+        if np.array_equal(order, np.arange(len(order))):  # in set order: a slice, no gather (cheap on a GPU)
+            picked = jax.tree.map(lambda x: x[:len(order)], sets)
+        else:
+            picked = jax.tree.map(lambda x: x[order], sets)
+        return picked, masks[order], scores, confidence[order], foreground
 
 
 @functools.partial(jax.jit, static_argnames="config")

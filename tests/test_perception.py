@@ -122,7 +122,10 @@ def test_the_robot_seen_in_the_views_is_not_an_object(oricorn):
     perception = Perception(*oricorn, PerceptionConfig())
     views = obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS], obs[C.OBS_BOXES]
     base = obs[C.OBS_ROBOT_BASE]
-    at_robot = lambda hyp: np.linalg.norm(np.asarray(hyp.states.c[0])[hyp.mask[0], :2] - base[:2], axis=1) < 0.15  # noqa: E731
+
+    def at_robot(hyp):  # (kept slots,) whether each is within 15 cm of the robot's base, horizontally
+        return np.linalg.norm(np.asarray(hyp.states.c[0])[hyp.mask[0], :2] - base[:2], axis=1) < 0.15
+
     assert at_robot(perception(*views)).any()   # the premise: without the exclusion, the robot is taken for one
     capsules = robot_capsules(build_latent_robot(*oricorn).at(base), obs[C.OBS_QPOS])
     hyp = perception(*views, exclude=capsules)

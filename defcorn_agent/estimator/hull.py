@@ -320,7 +320,7 @@ def hull_objects(hull: Hull, view_blobs: np.ndarray | None = None,
     """
     grid, index, pixel = hull.grid, hull.index, hull.pixel
     rows = np.flatnonzero(hull.occupied)
-    parts = _connected(grid, index, [rows], min_voxels)
+    parts = _connected(index, [rows], min_voxels)
     if view_blobs is not None:
         if origins is None:
             raise ValueError("splitting by view blobs needs the camera origins (V, 3)")
@@ -333,7 +333,7 @@ def hull_objects(hull: Hull, view_blobs: np.ndarray | None = None,
                 on = pix >= 0
                 lab = np.where(on, flat_blobs[v][np.clip(pix, 0, None)], 0)
                 hidden = on & (owner[np.clip(pix, 0, None)] != k)
-                split += _split(grid, index, part, lab, hidden, min_voxels)
+                split += _split(index, part, lab, hidden, min_voxels)
             parts = split
         parts = _merge_floating(grid, index, parts)
     parts = _drop_phantoms(parts, pixel, hull.image_size, phantom_cover)
@@ -359,7 +359,7 @@ def _front_owner(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray], pi
     return owner
 
 
-def _split(grid: VoxelGrid, index: np.ndarray, part: np.ndarray, labels: np.ndarray, hidden: np.ndarray,
+def _split(index: np.ndarray, part: np.ndarray, labels: np.ndarray, hidden: np.ndarray,
            min_voxels: int) -> list[np.ndarray]:
     """One component (rows ``part``) split by one view's blob labels (Q',) (0 = unlabelled) of its voxels;
     ``hidden`` (Q',) marks voxels hidden there behind another component. Every blob holding >= min_voxels
@@ -372,11 +372,12 @@ def _split(grid: VoxelGrid, index: np.ndarray, part: np.ndarray, labels: np.ndar
         return [part]
     piece_of = np.searchsorted(big, labels)
     piece_of = np.where(np.isin(labels, big), piece_of + 1, 0)                  # 1..P, 0 = none
-    volume = np.zeros(grid.shape, np.int64)
-    volume[tuple(index[part].T)] = piece_of
+    local, shape = _crop(index[part])
+    volume = np.zeros(shape, np.int64)
+    volume[tuple(local.T)] = piece_of
     if hidden.any():  # union the pieces that touch one 26-connected group of hidden voxels
-        bridge = np.zeros(grid.shape, bool)
-        bridge[tuple(index[part[hidden]].T)] = True
+        bridge = np.zeros(shape, bool)
+        bridge[tuple(local[hidden].T)] = True
         groups, _ = ndimage.label(bridge, structure=np.ones((3, 3, 3)))
         parent = np.arange(len(big) + 1)
 
@@ -397,15 +398,15 @@ def _split(grid: VoxelGrid, index: np.ndarray, part: np.ndarray, labels: np.ndar
         if piece_of.max() < 2:
             return [part]
     pieces = [part[piece_of == k] for k in range(1, piece_of.max() + 1)]
-    rest = part[piece_of == 0]
-    if len(rest):  # the rest goes to the nearest piece (grid distance)
-        volume = np.zeros(grid.shape, np.int32)
-        for k, piece in enumerate(pieces):
-            volume[tuple(index[piece].T)] = k + 1
+    rest = piece_of == 0
+    if rest.any():  # the rest goes to the nearest piece (grid distance)
+        volume = np.zeros(shape, np.int32)
+        volume[tuple(local.T)] = piece_of
         _, nearest = ndimage.distance_transform_edt(volume == 0, return_indices=True)
-        owner = volume[tuple(nearest[(slice(None), *index[rest].T)])]
+        owner = volume[tuple(nearest[(slice(None), *local[rest].T)])]
+        rest = part[rest]
         pieces = [np.concatenate([p, rest[owner == k + 1]]) for k, p in enumerate(pieces)]
-    return [q for piece in pieces for q in _connected(grid, index, [piece], min_voxels)]
+    return [q for piece in pieces for q in _connected(index, [piece], min_voxels)]
 
 
 def _merge_floating(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
@@ -417,14 +418,18 @@ def _merge_floating(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray])
     changed = True
     while changed and len(parts) > 1:
         changed = False
-        labels = np.zeros(grid.shape, np.int32)
-        for k, part in enumerate(parts):
-            labels[tuple(index[part].T)] = k + 1
+        everything = np.concatenate([index[p] for p in parts])
+        local, shape = _crop(everything)
+        labels = np.zeros(shape, np.int32)
+        ids = np.concatenate([np.full(len(p), k + 1) for k, p in enumerate(parts)])
+        labels[tuple(local.T)] = ids
         for k, part in enumerate(parts):
             if not np.all(below[tuple(index[part].T)]):
                 continue                                                      # it rests on a support
-            shell = ndimage.binary_dilation(labels == k + 1, structure=np.ones((3, 3, 3)))
-            touching = labels[shell & (labels > 0) & (labels != k + 1)]
+            mine = local[ids == k + 1]                                        # its box, one voxel all round
+            window = labels[tuple(slice(a - 1, b + 2) for a, b in zip(mine.min(0), mine.max(0)))]
+            shell = ndimage.binary_dilation(window == k + 1, structure=np.ones((3, 3, 3)))
+            touching = window[shell & (window > 0) & (window != k + 1)]
             if not len(touching):
                 continue
             into = int(np.bincount(touching).argmax()) - 1
@@ -435,14 +440,22 @@ def _merge_floating(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray])
     return parts
 
 
-def _connected(grid: VoxelGrid, index: np.ndarray, parts: list[np.ndarray], min_voxels: int) -> list[np.ndarray]:
+def _crop(voxels: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Voxel indices (Q, 3) in the box that holds them with one empty voxel all round: (local indices (Q, 3),
+    the box's shape). Labelling, dilating and distances over that box equal those over the whole grid."""
+    lo = voxels.min(0) - 1
+    return voxels - lo, tuple(int(n) for n in voxels.max(0) - lo + 2)
+
+
+def _connected(index: np.ndarray, parts: list[np.ndarray], min_voxels: int) -> list[np.ndarray]:
     """The 26-connected components (rows) of >= min_voxels voxels of each part (rows into ``index``)."""
     out = []
     for part in parts:
-        volume = np.zeros(grid.shape, np.int32)
-        volume[tuple(index[part].T)] = 1
+        local, shape = _crop(index[part])
+        volume = np.zeros(shape, np.int32)
+        volume[tuple(local.T)] = 1
         labels, count = ndimage.label(volume, structure=np.ones((3, 3, 3)))
-        lab = labels[tuple(index[part].T)]
+        lab = labels[tuple(local.T)]
         sizes = np.bincount(lab, minlength=count + 1)
         out += [part[lab == k] for k in range(1, count + 1) if sizes[k] >= min_voxels]
     return out

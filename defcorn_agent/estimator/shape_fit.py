@@ -38,7 +38,6 @@ import numpy as np
 
 from defcorn_agent.estimator.hull import HullObject, support_boxes
 from defcorn_agent.estimator.model import project_points
-from defcorn_env.conventions import project
 from defcorn_env.objects import (CATEGORIES, COLOURS, MATERIALS, SYMMETRIC_CATEGORIES, ObjectSpec, build_object,
                                  library_shape_ids)
 from defcorn_env.paths import ASSETS_DIR
@@ -192,16 +191,21 @@ def _footprints(obj: HullObject, voxel: float, foreground: np.ndarray, intrinsic
     the crops' corners (V, 2) (row, col), the crop (the least of ``crops`` twice the footprints' largest
     side) and the pixel stride: footprints too large for the largest crop are pooled by that stride."""
     offsets = np.stack(np.meshgrid(*[(-0.25, 0.25)] * 3, indexing="ij"), -1).reshape(-1, 3) * voxel
-    samples = (obj.points[:, None] + offsets[None]).reshape(-1, 3)
+    samples = (obj.points[:, None] + offsets[None]).reshape(-1, 3).astype(np.float64)
     height, width = foreground.shape[1:]
+    extrinsics = np.asarray(extrinsics, np.float64)
+    in_cam = np.einsum("vnj,vji->vni", samples[None] - extrinsics[:, None, :3, 3], extrinsics[:, :3, :3])
+    depth = in_cam[..., 2]                                                           # (V, N), as ``project``
+    keep = depth > 1e-2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        intrinsics = np.asarray(intrinsics, np.float64)[:, None]
+        uv = intrinsics[..., :2] * in_cam[..., :2] / depth[..., None] + intrinsics[..., 2:]
+    uv = np.floor(np.where(keep[..., None], uv, -1.0)).astype(np.int64)
+    keep &= (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0) & (uv[..., 1] < height)
     pixels = []
     for v in range(len(intrinsics)):
-        uv, depth = project(samples, intrinsics[v], extrinsics[v])
-        keep = depth > 1e-2
-        uv = np.floor(np.where(keep[:, None], uv, -1.0)).astype(np.int64)
-        keep &= (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        uv = uv[keep]
-        pixels.append(uv[foreground[v, uv[:, 1], uv[:, 0]]][:, ::-1])                  # (row, col)
+        pix = uv[v][keep[v]]
+        pixels.append(pix[foreground[v, pix[:, 1], pix[:, 0]]][:, ::-1])                  # (row, col)
     side = max([int(np.ptp(p, axis=0).max()) + 1 for p in pixels if len(p)] or [1])
     stride = max(1, int(np.ceil(2 * side / crops[-1])))
     crop = next(c for c in crops if c * stride >= 2 * side or c == crops[-1])
@@ -259,7 +263,8 @@ def fit_shapes(space: SearchSpace, objects: list[HullObject], voxel: float, fore
         if not len(near):
             fits.append(None)
             continue
-        score = functools.partial(_score, space.canonical, footprint, corner, intrinsics / stride, extrinsics, crop)
+        score = functools.partial(_score, space.canonical,
+                                  _padded_views(footprint, corner, intrinsics / stride, extrinsics), crop)
         iou = score(shapes[near], scales[near], yaws[near], np.broadcast_to(base0, (len(near), 3)))
         top = near[np.argsort(-iou)[:config.refine_top]]
         steps = np.arange(-config.shift_steps, config.shift_steps + 1) * config.shift
@@ -285,30 +290,33 @@ def _score_chunk(canonical, shapes, scales, yaws, bases, footprint, corner, intr
                           crop, view_mask)
 
 
-def _score(canonical, footprint, corner, intrinsics, extrinsics, crop, shapes, scales, yaws, bases) -> np.ndarray:
-    """(C,) IoU of candidates given as rows (C,) of shape, scale, yaw and bases (C, 3), in fixed-size chunks
-    over ``MAX_VIEWS`` views (padded views are masked out): one compilation per crop size."""
+def _padded_views(footprint, corner, intrinsics, extrinsics) -> tuple[jax.Array, ...]:
+    """An object's footprints, crop corners and cameras padded to ``MAX_VIEWS`` views (copies of the first,
+    masked out) and the view mask, put on the device at once (both passes of its fit score against them)."""
     views = len(footprint)
 
     def pad(x):
-        x = jnp.asarray(x)
-        return jnp.concatenate([x, jnp.repeat(x[:1], MAX_VIEWS - views, axis=0)])
+        return np.concatenate([x, np.repeat(x[:1], MAX_VIEWS - views, axis=0)])
 
-    footprint, corner, intrinsics, extrinsics = (pad(x) for x in (footprint, corner, intrinsics, extrinsics))
-    view_mask = jnp.arange(MAX_VIEWS) < views
+    return tuple(jax.device_put((pad(footprint), pad(corner), pad(intrinsics), pad(extrinsics),
+                                 np.arange(MAX_VIEWS) < views)))
+
+
+def _score(canonical, views: tuple[jax.Array, ...], crop: int, shapes, scales, yaws, bases) -> np.ndarray:
+    """(C,) IoU of candidates given as rows (C,) of shape, scale, yaw and bases (C, 3) against ``views``
+    (``_padded_views``), in fixed-size chunks: one compilation per crop size."""
     out = []
-    for lo in range(0, len(shapes), _CHUNK):
+    for lo in range(0, len(shapes), _CHUNK):  # every chunk dispatched before any is read back
         idx = np.resize(np.arange(lo, min(lo + _CHUNK, len(shapes))), _CHUNK)
-        iou = _score_chunk(canonical, shapes[idx], scales[idx], yaws[idx], bases[idx], footprint, corner,
-                           intrinsics, extrinsics, view_mask, crop)
-        out.append(np.asarray(iou)[:min(_CHUNK, len(shapes) - lo)])
-    return np.concatenate(out)
+        out.append(_score_chunk(canonical, shapes[idx], scales[idx], yaws[idx], bases[idx], *views, crop))
+    return np.concatenate([np.asarray(iou) for iou in out])[:len(shapes)]
 
 
 def fitted_geometry(library: ShapeLibrary, fit: ShapeFit) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The fit's surface cloud (P, 3), volumetric centroid (3,) and representative points (M, 3), world."""
-    scale, yaw, base = jnp.float32(fit.scale), jnp.float32(fit.yaw), jnp.asarray(fit.base)
-    cloud, centroid, reps = (np.asarray(place(jnp.asarray(x), scale, yaw, base)) for x in (
+    c, s = np.cos(fit.yaw), np.sin(fit.yaw)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])             # numpy: no device round trips
+    cloud, centroid, reps = ((fit.scale * x @ turn.T + fit.base).astype(np.float32) for x in (
         library.points[fit.shape], library.centroid[fit.shape][None], library.rep_points[fit.shape]))
     return cloud, centroid[0], reps
 
