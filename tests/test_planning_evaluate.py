@@ -8,7 +8,7 @@ import pytest
 
 from defcorn_agent.oricorn.config import small_config
 from defcorn_agent.oricorn.model import init_params
-from defcorn_agent.planning.evaluate import PAPER, add_arguments, evaluate_grasp, evaluate_motion
+from defcorn_agent.planning.evaluate import PAPER, add_arguments, evaluate_grasp, evaluate_motion, perception_fn
 from defcorn_agent.planning.grasp import GraspConfig
 from defcorn_agent.planning.motion import MotionConfig
 from defcorn_env.objects.spec import CATEGORIES
@@ -45,6 +45,33 @@ def test_grasp_benchmark_records_failures_by_kind(params):
     assert row["outcomes"] == {"0": "success" if row["success"] else next(iter(row["failures"]))}
     assert row["categories"] == {"0": category}
     assert out["grasp_config"]["lift"] >= 0.5
+
+
+def test_estimated_states_leave_out_the_robot(params):
+    """perception_fn hands the perception the robot's link capsules at the observation's joints and base."""
+    import gymnasium as gym
+    import numpy as np
+
+    from defcorn_agent.perception import Hypotheses, PerceptionConfig, placeholder_states
+    from defcorn_env import conventions as C
+
+    class Recorder:  # a Perception's interface, recording what it is given
+        config, oricorn_params, oricorn_config = PerceptionConfig(), params, CONFIG
+        excluded = None
+
+        def __call__(self, images, intrinsics, extrinsics, boxes, key=None, exclude=None):
+            Recorder.excluded = exclude
+            return Hypotheses(placeholder_states(CONFIG), np.ones((1, 1)), np.ones((1, 1), bool), np.ones(1), "hull", 0.0)
+
+    for task in ("defcorn/Grasp-v0", "defcorn/MotionPlan-v0"):
+        env = gym.make(task, height=32, width=32)
+        obs, info = env.reset(seed=0)
+        env.close()
+        perception_fn(Recorder())(obs, info)
+        segments, radii = Recorder.excluded
+        assert segments.shape == (len(radii), 2, 3) and np.all(radii > 0)
+        base = obs[C.OBS_ROBOT_BASE]
+        assert np.linalg.norm(segments[0].mean(0)[:2] - base[:2]) < 0.15  # link0 stands on the base
 
 
 def test_arguments():

@@ -33,6 +33,7 @@ from defcorn_agent.planning.latent_robot import build_latent_robot, robot_capsul
 from defcorn_agent.planning.motion import MotionConfig, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
 from defcorn_agent.planning.scene import oracle_states, scene_obstacles, state_radius, true_objects
+from defcorn_env.conventions import OBS_QPOS, OBS_ROBOT_BASE
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
 from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS
 
