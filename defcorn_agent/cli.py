@@ -338,7 +338,7 @@ def _train_segmentation(args) -> dict:
 def _train_oricorn(args) -> dict:
     from defcorn_agent.oricorn import config as model_configs
     from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain
-    from defcorn_agent.oricorn.weights import export_weights
+    from defcorn_agent.oricorn.pretrain import export_weights
 
     if args.export:
         out = export_weights(args.workdir / "checkpoint", args.export, optimizer=not args.no_optimizer_state)
@@ -528,7 +528,7 @@ def _check_estimation(args) -> str | None:
 
 def _eval_estimation(args) -> dict:
     from defcorn_agent.estimator.evaluate import evaluate_estimator, evaluate_perception, evaluate_targets, make_refiner
-    from defcorn_agent.estimator.train import load_estimator
+    from defcorn_agent.estimator.weights import load_estimator
     from defcorn_agent.oricorn.weights import load_weights
 
     oricorn_params, oricorn_config, oricorn_meta = load_weights(args.oricorn_weights)

@@ -239,7 +239,7 @@ class Perception:
 
     def _load_estimator(self, weights, oricorn_encoder_sha256) -> None:
         from defcorn_agent.checkpoint import CheckpointError
-        from defcorn_agent.estimator.train import load_estimator
+        from defcorn_agent.estimator.weights import load_estimator
 
         folder = Path(weights) if weights is not None else SHIPPED_ESTIMATOR
         try:

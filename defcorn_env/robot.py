@@ -116,3 +116,35 @@ def arm_joint_ranges() -> np.ndarray:
     """(7, 2) lower / upper limits (rad) of the arm joints."""
     model = panda_spec().compile()
     return np.array([model.jnt_range[model.joint(j).id] for j in ARM_JOINTS])
+
+
+@functools.cache
+def collision_meshes() -> dict[str, trimesh.Trimesh]:
+    """The Panda's collision meshes as compiled by MuJoCo: "panda/link0".."panda/link7" in their
+    body frames, and "gripper" (hand_col + both finger meshes, fingers open) in panda0_link7's frame."""
+    import trimesh
+
+    model = panda_spec().compile()
+    data = mujoco.MjData(model)
+    for joint in FINGER_JOINTS:
+        data.joint(joint).qpos = FINGER_OPEN
+    mujoco.mj_kinematics(model, data)
+
+    def in_body_frame(geom: int, body: str) -> trimesh.Trimesh:
+        mid = model.geom_dataid[geom]
+        va, fa = model.mesh_vertadr[mid], model.mesh_faceadr[mid]
+        world = data.geom_xpos[geom] + model.mesh_vert[va:va + model.mesh_vertnum[mid]] @ data.geom_xmat[geom].reshape(3, 3).T
+        b = model.body(body).id
+        local = (world - data.xpos[b]) @ data.xmat[b].reshape(3, 3)
+        return trimesh.Trimesh(local, model.mesh_face[fa:fa + model.mesh_facenum[mid]], process=False)
+
+    mesh_geoms = {}  # (body name, mesh name) -> geom id
+    for g in range(model.ngeom):
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mesh_geoms[model.body(model.geom_bodyid[g]).name, model.mesh(model.geom_dataid[g]).name] = g
+    meshes = {f"panda/link{i}": in_body_frame(mesh_geoms[f"panda0_link{i}", f"link{i}_col"], f"panda0_link{i}")
+              for i in range(8)}
+    hand = [in_body_frame(mesh_geoms[HAND_BODY, "hand_col"], HAND_BODY)]
+    fingers = [in_body_frame(mesh_geoms[b, "finger_viz"], HAND_BODY) for b in FINGER_BODIES]
+    meshes["gripper"] = trimesh.boolean.union(hand + fingers, engine="manifold")
+    return meshes

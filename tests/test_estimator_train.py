@@ -88,7 +88,8 @@ def test_exported_weights_run_the_estimation_benchmark(setup, tmp_path, capsys):
 
 def test_starts_from_exported_weights_with_a_fresh_optimiser(setup, tmp_path):
     from defcorn_agent.checkpoint import load_meta
-    from defcorn_agent.estimator.train import export_estimator, load_estimator
+    from defcorn_agent.estimator.train import export_estimator
+    from defcorn_agent.estimator.weights import load_estimator
 
     root, weights, config, _ = setup
     exported = export_estimator(root / "run" / "checkpoint", tmp_path / "def")

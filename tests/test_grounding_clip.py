@@ -182,7 +182,6 @@ def test_train_command_renders_trains_and_exports(tmp_path, capsys):
     assert clip.load_clip(tmp_path / "exported").encode_text(["a red mug"]).shape[0] == 1
 
 
-@pytest.mark.skipif(not (clip.SHIPPED_MODEL / clip.CONFIG_FILE).exists(), reason="no shipped CLIP model yet")
 def test_the_shipped_model_loads_offline():
     model = clip.load_clip()
     assert model.encode_text(["the red mug"]).shape == (1, model.embed_dim)

@@ -19,7 +19,7 @@ from defcorn_agent.grounding.ground import (
 from defcorn_agent.oricorn import ObjectState, init_params, small_config
 from defcorn_agent.oricorn.equivariant import safe_norm
 from defcorn_agent.oricorn.model import RayPrediction
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_env import conventions
 from defcorn_env.datagen.scenes import default_scene_config, generate_scene_record
 
@@ -234,7 +234,6 @@ def test_grounding_config_and_command_errors(scene, random_oricorn):
                        options=GroundingConfig(threshold=0.999, stride=4))
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_trained_oricorn_owns_the_rendered_objects_pixels():
     params, config, _ = load_weights()
     scene_config = dataclasses.replace(default_scene_config(), split="test", image_size=(48, 84))

@@ -1,14 +1,9 @@
 """The shipped CLIP and oriCORN weights ground phrases on rendered TEST-split scenes, offline."""
 import defcorn_env  # noqa: F401
 
-import pytest
-
 from defcorn_agent.grounding import clip
 from defcorn_agent.grounding.evaluate import evaluate_grounding, scene_records
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
-
-pytestmark = pytest.mark.skipif(not (clip.SHIPPED_MODEL / clip.CONFIG_FILE).exists() or not SHIPPED_WEIGHTS.exists(),
-                                reason="needs the shipped assets/clip and assets/oricorn")
+from defcorn_agent.oricorn.weights import load_weights
 
 
 def test_shipped_models_rank_the_named_object_first_on_test_scenes():

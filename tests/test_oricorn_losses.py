@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from defcorn_agent.oricorn import create_train_state, eval_step, small_config, train_step
+from defcorn_agent.oricorn import small_config
+from defcorn_agent.oricorn.losses import create_train_state, eval_step, train_step
 from defcorn_env.geometry import object_below_plane
 
 CFG = small_config()

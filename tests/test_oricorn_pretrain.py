@@ -11,7 +11,8 @@ from defcorn_agent import cli
 from defcorn_agent.checkpoint import CheckpointError, load_meta
 from defcorn_agent.oricorn.config import default_config, small_config
 from defcorn_agent.oricorn.pretrain import PretrainConfig, pretrain, restore_or_create
-from defcorn_agent.oricorn.weights import export_weights, load_weights
+from defcorn_agent.oricorn.pretrain import export_weights
+from defcorn_agent.oricorn.weights import load_weights
 
 # Held-out pairs from the train pool here: the same code as the test split, without a second compile.
 TINY = PretrainConfig(batch_size=4, log_every=1, eval_every=100, eval_pairs=4, eval_split="train", shapes_per_category=1,

@@ -12,7 +12,7 @@ import pytest
 from defcorn_agent.oricorn.config import small_config
 from defcorn_agent.oricorn.model import init_params
 from defcorn_agent.oricorn.state import ObjectState
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.planning.collision import CollisionChecker, box_faces, make_obstacles
 from defcorn_agent.planning.errors import PlanningInputError
 from defcorn_agent.planning.latent_robot import build_latent_robot, link_states_batch
@@ -85,7 +85,6 @@ def test_padding_leaves_the_logits_unchanged(untrained):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_agreement_with_mujoco_on_sampled_configurations():
     params, config, _ = load_weights()
     env = gym.make("defcorn/MotionPlan-v0", num_views=2, height=32, width=32).unwrapped

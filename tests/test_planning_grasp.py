@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.oricorn.model import RayPrediction
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.collision import make_obstacles, points_in_solids
@@ -73,7 +73,6 @@ def test_sampled_poses_put_the_fingertip_midpoint_in_the_ball():
     assert np.linalg.norm(mid - [0.5, 0.0, 0.8], axis=1).max() <= 0.05 + 1e-6
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_f_occ_scores_rank_the_axis_grasp_of_a_can_first():
     params, config, _ = load_weights()
     spec = ObjectSpec("can", int(library_shape_ids("can", "test")[0]), "test", 1.0, "red", "matte").to_dict()
@@ -153,7 +152,6 @@ def can_on_table():
     return params, config, objects, obstacles
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_open_gripper_occupancy_check_tells_between_from_inside(can_on_table):
     params, config, objects, obstacles = can_on_table
     top = float(objects.meshes[0].bounds[1, 2])
@@ -167,7 +165,6 @@ def test_open_gripper_occupancy_check_tells_between_from_inside(can_on_table):
     assert logits[0] <= 0 < logits[1] and np.isinf(logits[2])
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_oracle_grasp_holds_a_can_through_the_lift():
     import gymnasium as gym
 
@@ -216,7 +213,6 @@ def test_ray_contacts_also_need_pads_clear_of_the_probe_occupancy():
     assert float(antipodal_scores(cylinder, pts, jnp.array([0, 0, HEIGHT / 2]), 0.5, 0.5, probes, wall)[0][0]) == 0.0
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_shape_logits_count_the_representative_points_as_occupied(can_on_table):
     params, config, _, obstacles = can_on_table
     can = jax.tree.map(lambda x: x[0, 0], obstacles.objects)

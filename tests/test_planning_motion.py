@@ -5,7 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.planning.collision import CollisionChecker, make_obstacles
 from defcorn_agent.planning.errors import NoPathError, PlanningInputError
 from defcorn_agent.planning.latent_robot import build_latent_robot
@@ -100,7 +100,6 @@ def test_path_with_the_true_geometry_is_collision_free_in_mujoco(shelf):
     assert terminated and reward == 1.0 and info["report"]["nodes_in_collision"] == 0
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_latent_plan_is_collision_free_in_mujoco(shelf):
     env, obs, info = shelf
     params, config, _ = load_weights()

@@ -7,11 +7,10 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from defcorn_agent.oricorn.config import small_config
 from defcorn_agent.oricorn.model import init_params
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.planning.collision import CollisionChecker, make_obstacles
 from defcorn_agent.planning.latent_robot import build_latent_robot, link_states_batch
 from defcorn_agent.planning.orion import OrionChecker
@@ -36,7 +35,6 @@ def test_bound_rules_and_cloud_shapes():
     assert OrionChecker(params, CONFIG, latent, buried, num_points=64)(home)[0]
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_agreement_and_time_beside_the_latent_checker():
     params, config, _ = load_weights()
     env = gym.make("defcorn/MotionPlan-v0", num_views=2, height=32, width=32).unwrapped

@@ -8,7 +8,7 @@ import pytest
 
 from defcorn_agent.oricorn.config import small_config
 from defcorn_agent.oricorn.model import init_params
-from defcorn_agent.oricorn.weights import SHIPPED_WEIGHTS, load_weights
+from defcorn_agent.oricorn.weights import load_weights
 from defcorn_agent.planning.collision import make_obstacles
 from defcorn_agent.planning.errors import NoPlacementError, PlanningInputError
 from defcorn_agent.planning.place import (
@@ -65,7 +65,6 @@ def test_bad_inputs():
         plan_placements(params, config, jax.tree.map(lambda x: x[0], states), 0.1, states, 0.1, "left", 0.7, obstacles)
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="trained oriCORN weights (assets/oricorn) not shipped yet")
 def test_placements_hold_on_the_true_geometry():
     params, config, _ = load_weights()
     env = gym.make("defcorn/PickPlace-v0", num_views=2, height=32, width=32, scene_kind="table",

@@ -19,7 +19,8 @@ import numpy as np
 from defcorn_agent.estimator.config import EstimatorConfig
 from defcorn_agent.estimator.data import ground_truth_states
 from defcorn_agent.estimator.diffusion import Estimate, estimate
-from defcorn_agent.estimator.metrics import evaluate_scenes, occupancy_point_cloud
+from defcorn_agent.estimator.metrics import evaluate_scenes
+from defcorn_agent.oricorn.surface import occupancy_point_cloud
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import occupancy
 from defcorn_agent.oricorn.state import ObjectState

@@ -24,6 +24,7 @@ from defcorn_agent.estimator import diffusion, model
 from defcorn_agent.estimator.config import EstimatorConfig, default_config
 from defcorn_agent.estimator.data import estimator_batches
 from defcorn_agent.estimator.losses import DISTANCE_FORMS, create_train_state, make_train_step
+from defcorn_agent.estimator.weights import check_targets, config_from_meta
 from defcorn_agent.parallel import DataParallel, to_host
 from defcorn_agent.throughput import StepClock
 
@@ -114,7 +115,7 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
         params = make_params()
     else:
         params, init_meta = restore_params(init_weights, make_params)
-        _check_targets(init_weights, init_meta, oricorn_meta["encoder_sha256"])
+        check_targets(init_weights, init_meta, oricorn_meta["encoder_sha256"])
         meta_config["init"] = init_record(init_weights, init_meta)
     state = create_train_state(params, train.learning_rate)
     if (ckpt / "meta.json").exists():
@@ -157,36 +158,7 @@ def train_estimator(workdir: str | Path, data: str | Path, minutes: float, max_s
     return {"step": step, "steps_this_run": step - first, **timing, "last_metrics": metrics_row}
 
 
-def _config_from_meta(folder: Path) -> EstimatorConfig:
-    try:
-        return EstimatorConfig(**load_meta(folder)["config"]["estimator"])
-    except (KeyError, TypeError) as exc:
-        raise CheckpointError(f"{folder} does not record an estimator config: {exc}") from exc
-
-
 def export_estimator(checkpoint: str | Path, out: str | Path) -> Path:
     """Write the params of a training checkpoint as an estimator weights folder."""
-    config = _config_from_meta(Path(checkpoint))
+    config = config_from_meta(Path(checkpoint))
     return export_params(checkpoint, out, create_train_state(model.init_params(jax.random.PRNGKey(0), config)))
-
-
-def load_estimator(folder: str | Path, oricorn_encoder_sha256: str | None = None) -> tuple[dict, EstimatorConfig, dict]:
-    """(params, config, meta) of an estimator weights folder; CheckpointError if missing or corrupted, or
-    when ``oricorn_encoder_sha256`` (``load_weights``' meta has it) is given and the estimator learnt the
-    targets of another oriCORN encoder."""
-    config = _config_from_meta(Path(folder))
-    params, meta = restore_params(folder, lambda: model.init_params(jax.random.PRNGKey(0), config))
-    if oricorn_encoder_sha256 is not None:
-        _check_targets(folder, meta, oricorn_encoder_sha256)
-    return params, config, meta
-
-
-def _check_targets(folder: str | Path, meta: dict, oricorn_encoder_sha256: str) -> None:
-    """CheckpointError unless the estimator weights of ``meta`` learnt the targets of the oriCORN encoder
-    with this sha256 (weights that differ in their decoders alone make the same targets)."""
-    trained_on = meta["config"].get("oricorn_encoder_sha256")
-    if trained_on != oricorn_encoder_sha256:
-        raise CheckpointError(f"{folder} was trained on the targets of other oriCORN weights (encoder sha256 "
-                              f"{trained_on}, not {oricorn_encoder_sha256}): use oriCORN weights with the encoder "
-                              "it was trained with, or retrain it")
-

@@ -182,7 +182,7 @@ def estimator_states(weights: str | Path, seed: int = 0, samples: int = 8) -> Es
     """estimate_fn of DEF's estimator weights: of ``samples`` diffusion sample sets the most confident one
     (``Estimate.ranked``), its kept slots."""
     from defcorn_agent.estimator.diffusion import estimate
-    from defcorn_agent.estimator.train import load_estimator
+    from defcorn_agent.estimator.weights import load_estimator
 
     params, config, _ = load_estimator(weights)
 

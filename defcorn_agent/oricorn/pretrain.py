@@ -26,12 +26,12 @@ import jax
 import numpy as np
 
 from defcorn_agent.checkpoint import (
-    OPTIMIZER_DIR, CheckpointError, init_record, load_meta, restore, restore_optimizer, save,
+    OPTIMIZER_DIR, CheckpointError, export_params, init_record, load_meta, restore, restore_optimizer, save,
 )
 from defcorn_agent.oricorn.config import OricornConfig, default_config
 from defcorn_agent.oricorn.losses import TrainState, create_train_state, eval_step, train_step
-from defcorn_agent.oricorn.training_log import read_log, run_record, start_log, with_run, write_log
-from defcorn_agent.oricorn.weights import load_weights, trains_encoder
+from defcorn_agent.oricorn.training_log import TRAINING_LOG, read_log, run_record, start_log, with_run, write_log
+from defcorn_agent.oricorn.weights import config_from_meta, load_weights, trains_encoder
 from defcorn_agent.parallel import DataParallel, to_host
 from defcorn_agent.throughput import StepClock
 
@@ -264,3 +264,20 @@ def pretrain(workdir: str | Path, minutes: float, max_steps: int | None = None,
         log.close()
     return {"step": step, "steps_this_run": step - first_step, **timing, "train": train_metrics,
             "eval_test_split": evaluation}
+
+
+def export_weights(checkpoint: str | Path, out: str | Path, optimizer: bool = False) -> Path:
+    """Write the params of a pre-training checkpoint (a TrainState) as a weights folder, with the checkpoint's
+    ``training_log.json`` beside them; ``optimizer``: also the optimiser state and step count
+    (``checkpoint.OPTIMIZER_DIR``), from which a run started from these weights resumes."""
+    meta = load_meta(checkpoint)
+    config = config_from_meta(meta, Path(checkpoint))
+    # Shapes only (traced, never compiled): the checkpoint supplies every value.
+    template = jax.eval_shape(lambda: create_train_state(jax.random.PRNGKey(0), config, trains_encoder(meta["config"])))
+    out = export_params(checkpoint, out, template, optimizer)
+    log = read_log(checkpoint)
+    if log is not None:
+        write_log(out, log)
+    else:
+        (out / TRAINING_LOG).unlink(missing_ok=True)  # one left by an earlier export would not be of these params
+    return out

@@ -1,4 +1,4 @@
-"""oriCORN weights: export the parameters of a training checkpoint, and load shipped weights.
+"""oriCORN weights: load a weights folder for inference (``pretrain.export_weights`` writes them).
 
 A weights folder (``assets/oricorn`` ships one) is a ``defcorn_agent.checkpoint`` folder holding
 only the ``params`` tree, with the model config and the training record in ``meta.json`` and a
@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 from flax import serialization
 
-from defcorn_agent.checkpoint import CheckpointError, export_params, load_meta, restore_params
+from defcorn_agent.checkpoint import CheckpointError, load_meta, restore_params
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import init_params
 from defcorn_env.paths import ASSETS_DIR
@@ -24,7 +24,8 @@ from defcorn_env.paths import ASSETS_DIR
 SHIPPED_WEIGHTS = ASSETS_DIR / "oricorn"
 
 
-def _config_from_meta(meta: dict, folder: Path) -> OricornConfig:
+def config_from_meta(meta: dict, folder: Path) -> OricornConfig:
+    """The OricornConfig recorded in a folder's ``meta`` (meta.json); CheckpointError if it records none."""
     try:
         return OricornConfig(**meta["config"]["model"])
     except (KeyError, TypeError) as exc:
@@ -41,26 +42,6 @@ def encoder_sha256(params: dict) -> str:
     return hashlib.sha256(serialization.to_bytes(jax.device_get(params["encoder"]))).hexdigest()
 
 
-def export_weights(checkpoint: str | Path, out: str | Path, optimizer: bool = False) -> Path:
-    """Write the params of a pre-training checkpoint (a TrainState) as a weights folder, with the checkpoint's
-    ``training_log.json`` beside them; ``optimizer``: also the optimiser state and step count
-    (``checkpoint.OPTIMIZER_DIR``), from which a run started from these weights resumes."""
-    from defcorn_agent.oricorn.losses import create_train_state
-    from defcorn_agent.oricorn.training_log import TRAINING_LOG, read_log, write_log
-
-    meta = load_meta(checkpoint)
-    config = _config_from_meta(meta, Path(checkpoint))
-    # Shapes only (traced, never compiled): the checkpoint supplies every value.
-    template = jax.eval_shape(lambda: create_train_state(jax.random.PRNGKey(0), config, trains_encoder(meta["config"])))
-    out = export_params(checkpoint, out, template, optimizer)
-    log = read_log(checkpoint)
-    if log is not None:
-        write_log(out, log)
-    else:
-        (out / TRAINING_LOG).unlink(missing_ok=True)  # one left by an earlier export would not be of these params
-    return out
-
-
 def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig, dict]:
     """(params, config, meta) from a weights folder (default: the shipped ``assets/oricorn``); meta gets
     ``encoder_sha256`` (computed, not read).
@@ -69,6 +50,6 @@ def load_weights(folder: str | Path | None = None) -> tuple[dict, OricornConfig,
     """
     folder = Path(folder) if folder is not None else SHIPPED_WEIGHTS
     meta = load_meta(folder)
-    config = _config_from_meta(meta, folder)
+    config = config_from_meta(meta, folder)
     params, meta = restore_params(folder, lambda: init_params(jax.random.PRNGKey(0), config))
     return params, config, {**meta, "encoder_sha256": encoder_sha256(params)}

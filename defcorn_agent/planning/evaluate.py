@@ -32,7 +32,7 @@ from defcorn_agent.planning.ik import PandaIK
 from defcorn_agent.planning.latent_robot import build_latent_robot, robot_capsules
 from defcorn_agent.planning.motion import MotionConfig, plan_motion
 from defcorn_agent.planning.orion import OrionChecker
-from defcorn_agent.planning.scene import oracle_states, scene_obstacles, state_radius, true_objects
+from defcorn_agent.planning.scene import oracle_states, scene_obstacles, true_objects
 from defcorn_env.conventions import OBS_QPOS, OBS_ROBOT_BASE
 from defcorn_env.tasks.grasp import OBS_TARGET_POSITION
 from defcorn_env.tasks.motion import OBS_BOXES, OBS_GOAL_QPOS
@@ -132,10 +132,8 @@ def _motion_row(env, checker, scene: SceneStates, motion: MotionConfig, obs: dic
 
 
 SOLID_MARGIN = 0.003
-"""MotionPlan-v0's boxes grow by 3 mm for the planner: f_plane put links 0.5-2 mm into the boards at
-logits -1 to -2 (4 of the 6 oracle paths that touched the true geometry on seeds 0-67). Oracle seeds 0-67
-on the CPU: 62 / 68 with 3 mm and with 5 mm against 60 / 68 without (narrow passages then fail more often
-to "no path"; benchmarks/results/cpu_2026-12-18)."""
+"""MotionPlan-v0's boxes grow by 3 mm (m) for the planner: f_plane lets links reach 0.5-2 mm into the boards
+at logits the planner takes for free (measured in benchmarks/results/cpu_2026-12-18)."""
 MOTION_KEYS = ("nodes_in_collision", "max_penetration_m", "escaped", "perception_s", "search_s", "shortcut_s", "plan_s",
                "total_s", "checked", "waypoints", "setup_s")
 

@@ -19,13 +19,11 @@ finger's push (along the closing direction) lies in the friction cone about the 
 score is 1 - (worse of the two angles) / atan(mu), clipped to [0, 1], minus a small penalty on the
 contacts' offset from the centroid, averaged over the H hypotheses.
 
-Optional thin-wall clearance (all off by default): ``rep_radius`` > 0 makes clearance and the open-gripper
-check below use :func:`shape_logits` (f_occ, plus "inside" within ``rep_radius`` of the state's
-representative points p, which lie in the thin walls that f_occ misses), ``pad_margin`` > 0 adds probes
-that far in front of each open pad, and ``ray_probes`` makes the "ray" contacts need those probes clear
-too. Grasp-v0 oracle successes on seeds 0-19 / 100-119 with the other defaults: 12/20 / 7/20 with the
-three on (rep_radius 0.01, pad_margin 0.003), 10/20 / 9/20 with them off; off is no worse than before on
-either set (8/20 / 9/20 with keep=256 checked, ik_tries 16 and no position-only lift).
+Optional thin-wall clearance (all off by default: they helped on one seed set and hurt on another,
+docs/history.md): ``rep_radius`` > 0 makes clearance and the open-gripper check below use
+:func:`shape_logits` (f_occ, plus "inside" within ``rep_radius`` of the state's representative points p,
+which lie in the thin walls that f_occ misses), ``pad_margin`` > 0 adds probes that far in front of each
+open pad, and ``ray_probes`` makes the "ray" contacts need those probes clear too.
 
 The best candidates, ``keep`` at a time up to ``max_checked`` (until ``ik_tries`` are free), are then
 checked against every object (the target too) and every static solid, at the grasp and along the
@@ -40,12 +38,11 @@ approach (``approach_checks`` poses backed off along -z), in one of two ways (``
   for the one rigid body that comes within millimetres of the target.
 
 Free candidates with clearance (their worst logit at most ``clear_threshold``, -1) are tried first: checks
-go down the ranking until ``ik_tries`` of those are found. Oracle Grasp-v0 seeds 0-115 on the CPU: 96 / 116
-lifted against 82 / 116 in plain score order (18 gained, 4 lost; most gains are bowls that had been missed).
+go down the ranking until ``ik_tries`` of those are found (more bowls are lifted than in plain score order).
 Where no checked candidate is free, those whose worst logit is at most ``fallback_threshold`` (0.5) are
 tried, least colliding first: f_occ's blur about flat faces puts the few truly free grasps of the cameras
-(wider than the opening but for their depth) at logits 0.01-0.8 (oracle seeds 1 and 12: 3 and 31 of the
-ranked candidates keep the open gripper within 3 mm of the true meshes; f_occ calls none free).
+(wider than the opening but for their depth) at small positive logits. The measurements behind both:
+docs/history.md.
 The best free candidate that IK reaches wins (IK with ``ik_restarts`` restarts per stage: candidates
 are plentiful, unreachable ones should fail fast) and, given a whole-robot checker, only if the arm's
 approach (pre-grasp -> grasp on the straight line, in IK steps of ``approach_step``) is free too.
@@ -71,7 +68,6 @@ from defcorn_agent.planning.ik import PandaIK, grasp_configurations
 from defcorn_agent.planning.latent_robot import LatentRobot, surface_samples
 from defcorn_agent.planning.motion import interpolate_path
 from defcorn_env import robot
-from defcorn_env.datagen.pool import robot_collision_meshes
 
 GRIPPER_CHECKS = ("col", "occ")
 CONTACT_MODELS = ("occ", "ray", "both")
@@ -350,7 +346,7 @@ def score_grasps(params, config: OricornConfig, targets: ObjectState, rotations,
 def gripper_points(count: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
     """Points (count, 3) on the open gripper's collision surface in the hand frame -- half on the two
     fingers, half on the hand -- and a bounding sphere of them: centre (3,), radius."""
-    mesh = robot_collision_meshes()["gripper"]
+    mesh = robot.collision_meshes()["gripper"]
     rng = np.random.default_rng(seed)
     dense = surface_samples(mesh, 16 * count, rng)
     finger_start = float(finger_segment()[0][2]) - 0.06   # the finger bodies begin below the pads (z up to the tips)

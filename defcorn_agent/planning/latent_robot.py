@@ -22,7 +22,6 @@ from defcorn_agent.oricorn.model import encode_batch_jit
 from defcorn_agent.oricorn.state import ObjectState
 from defcorn_agent.planning.errors import PlanningInputError
 from defcorn_env import robot
-from defcorn_env.datagen.pool import robot_collision_meshes
 from defcorn_env.objects import convex_parts, representative_points
 
 LINK_NAMES = tuple(f"panda/link{i}" for i in range(8)) + ("gripper",)
@@ -214,7 +213,7 @@ def link_geometry(num_points: int = NUM_SURFACE_POINTS, seed: int = 0):
     """Encoder inputs of the L links in their body frames: points (L, N, 3), centroids (L, 3), rep points
     (L, M, 3), bounding radii (L,), capsule segments (L, 2, 3) and radii (L,) (numpy; parts from the
     coacd cache of the shape pool)."""
-    meshes = robot_collision_meshes()
+    meshes = robot.collision_meshes()
     rng = np.random.default_rng(seed)
     points, centroids, reps, radii, segments, capsule_radii = [], [], [], [], [], []
     for name in LINK_NAMES:

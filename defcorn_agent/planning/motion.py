@@ -7,11 +7,10 @@ is checked in order). A blocked shortcut thus costs about a ``coarse_stride``-th
 configurations, an extend step those before its first collision and the coarse ones, and the
 answers are those of checking every configuration in order: an extend or connect step keeps the
 collision-free prefix, a shortcut the free segments. On the CPU, where a call costs about its number
-of configurations, a coarse pass of every 8th (``CPU_COARSE_STRIDE``) cut the configurations checked
-2.8x and the planning time 1.6x on MotionPlan-v0 seeds 0-5 (the same paths;
-``benchmarks/motion_checks.py``). It doubles the calls, and on an accelerator, where a call of 1 or
-64 configurations costs about the same, the calls are what costs: there edges are checked in order
-by default (not measured there yet).
+of configurations, the default is a coarse pass of every 8th (``CPU_COARSE_STRIDE``; measured by
+``benchmarks/motion_checks.py``, docs/results.md). It doubles the calls, and on an accelerator, where a
+call of 1 or 64 configurations costs about the same, the calls are what costs: there edges are checked
+in order by default.
 The checker is any ``(Q, 7) -> (Q,) bool`` (True = collision), e.g. the
 latent ``CollisionChecker`` or the DEF-oriON baseline. Shortcutting: greedily from the start, the
 farthest waypoint reachable in a straight collision-free line (all candidates in one call), then

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from defcorn_agent.estimator.metrics import occupancy_point_cloud
+from defcorn_agent.oricorn.surface import occupancy_point_cloud
 from defcorn_agent.oricorn.config import OricornConfig
 from defcorn_agent.oricorn.model import occupancy
 from defcorn_agent.oricorn.state import ObjectState

@@ -10,7 +10,6 @@ a part's first vertex, so every part vertex is a real one).
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -21,6 +20,7 @@ from defcorn_env.objects import (
     CATEGORIES, COLOURS, MATERIALS, NUM_REP_POINTS, ObjectSpec, build_object, convex_parts,
     library_shape_ids, representative_points,
 )
+from defcorn_env import robot
 
 SOURCES = ("library", "panda_link", "gripper", "board")
 MAX_PARTS, MAX_PART_VERTS = 8, 32  # the coacd limits (COACD_PARAMS)
@@ -77,7 +77,7 @@ def build_shape_pool(split: str = "train", max_library_shapes_per_category: int 
         for sid in library_shape_ids(cat, split)[:max_library_shapes_per_category]:
             a = build_object(ObjectSpec(cat, sid, split, 1.0, next(iter(COLOURS)), MATERIALS[0]))
             rows.append((f"{cat}/{sid}", 0, ci, a.mesh, a.parts, a.centroid, a.rep_points))
-    for name, mesh in robot_collision_meshes().items():
+    for name, mesh in robot.collision_meshes().items():
         parts = convex_parts(mesh)
         rows.append((name, 2 if name == "gripper" else 1, -1, mesh, parts, mesh.center_mass, representative_points(parts)))
     rng = np.random.default_rng(seed)
@@ -118,35 +118,3 @@ def _stack(rows) -> ShapePool:
     )
 
 
-@functools.cache
-def robot_collision_meshes() -> dict[str, trimesh.Trimesh]:
-    """The Panda's collision meshes as compiled by MuJoCo: "panda/link0".."panda/link7" in their
-    body frames, and "gripper" (hand_col + both finger meshes, fingers open) in panda0_link7's frame."""
-    import mujoco
-
-    from defcorn_env.robot import FINGER_BODIES, FINGER_JOINTS, FINGER_OPEN, HAND_BODY, panda_spec
-
-    model = panda_spec().compile()
-    data = mujoco.MjData(model)
-    for joint in FINGER_JOINTS:
-        data.joint(joint).qpos = FINGER_OPEN
-    mujoco.mj_kinematics(model, data)
-
-    def in_body_frame(geom: int, body: str) -> trimesh.Trimesh:
-        mid = model.geom_dataid[geom]
-        va, fa = model.mesh_vertadr[mid], model.mesh_faceadr[mid]
-        world = data.geom_xpos[geom] + model.mesh_vert[va:va + model.mesh_vertnum[mid]] @ data.geom_xmat[geom].reshape(3, 3).T
-        b = model.body(body).id
-        local = (world - data.xpos[b]) @ data.xmat[b].reshape(3, 3)
-        return trimesh.Trimesh(local, model.mesh_face[fa:fa + model.mesh_facenum[mid]], process=False)
-
-    mesh_geoms = {}  # (body name, mesh name) -> geom id
-    for g in range(model.ngeom):
-        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
-            mesh_geoms[model.body(model.geom_bodyid[g]).name, model.mesh(model.geom_dataid[g]).name] = g
-    meshes = {f"panda/link{i}": in_body_frame(mesh_geoms[f"panda0_link{i}", f"link{i}_col"], f"panda0_link{i}")
-              for i in range(8)}
-    hand = [in_body_frame(mesh_geoms[HAND_BODY, "hand_col"], HAND_BODY)]
-    fingers = [in_body_frame(mesh_geoms[b, "finger_viz"], HAND_BODY) for b in FINGER_BODIES]
-    meshes["gripper"] = trimesh.boolean.union(hand + fingers, engine="manifold")
-    return meshes
