@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from defcorn_agent.estimator import config as estimator_configs  # noqa: E402
 from defcorn_agent.estimator import model  # noqa: E402
 from defcorn_agent.estimator.diffusion import estimate  # noqa: E402
-from defcorn_agent.estimator.train import load_estimator  # noqa: E402
+from defcorn_agent.estimator.weights import load_estimator  # noqa: E402
 from defcorn_agent.oricorn import config as oricorn_configs  # noqa: E402
 from defcorn_agent.oricorn.model import init_params  # noqa: E402
 from defcorn_agent.oricorn.weights import load_weights  # noqa: E402
