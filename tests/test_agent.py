@@ -61,10 +61,10 @@ def test_acts_on_the_observation_alone(agent, agent_env):
     target = true_objects(info["object_specs"], info["object_poses"]).centroids[info["command"]["target_index"]]
     centres = np.asarray(hyp.states.c[0])[hyp.mask[0]]
     assert np.linalg.norm(centres - target, axis=1).min() < 0.03
-    if plan.ok:
-        np.testing.assert_allclose(action["path"][0], obs["qpos"][:7], atol=0.05)   # the reach starts where the arm is
-    else:
-        np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
+    assert plan.ok, plan.failure
+    np.testing.assert_allclose(plan.reach.path[0], obs["qpos"][:7], atol=1e-5)   # the reach starts where the arm is
+    np.testing.assert_allclose(action["path"][-1], plan.grasp.configurations["grasp"], atol=1e-5)  # and ends at the grasp
+    assert action["gripper"] == 0
 
 
 def test_the_zero_estimator_keeps_nothing_and_grounding_fails(def_agent, agent_env):
@@ -72,6 +72,11 @@ def test_the_zero_estimator_keeps_nothing_and_grounding_fails(def_agent, agent_e
     plan = def_agent.plan(obs)
     assert plan.hypotheses.source == "def" and plan.hypotheses.states.c.shape[:2] == (2, 16)
     assert plan.failure.startswith("grounding")
+    def_agent.reset()
+    with pytest.warns(UserWarning, match="planning failed"):   # act() holds still where planning fails
+        action = def_agent.act(obs)
+    np.testing.assert_allclose(action["path"], hold_action(obs)["path"])
+    assert action["gripper"] == 0
 
 
 def test_plan_reports_every_stage_with_oracle_states(agent, agent_env):

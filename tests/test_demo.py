@@ -22,14 +22,34 @@ def test_oracle_demo_writes_the_report(tmp_path, small_agent_config):
     assert all((out / name).exists() for name in REPORT)
     report = (out / "report.md").read_text()
     assert "ORACLE" in report and "Fetch the can." in report
-    verdict = "SUCCEEDED" if summary["episode"]["success"] else "FAILED"
-    assert f"**Result: {verdict}**" in report and ("**Why:**" in report) == (not summary["episode"]["success"])
+    assert summary["episode"]["success"] is True, summary["why"]
+    assert "**Result: SUCCEEDED**" in report and "**Why:**" not in report
     stored = json.loads((out / "summary.json").read_text())
-    assert stored["oracle"] and stored["plan"]["command"] == "Fetch the can."
+    assert stored["oracle"] and stored["plan"]["command"] == "Fetch the can." and stored["plan"]["ok"]
     assert set(stored["plan"]["times_s"]) >= {"estimation", "grounding", "grasp"}
-    assert isinstance(summary["episode"]["success"], bool) and summary["total_wall_s"] > 0
-    if stored["plan"]["ok"]:
-        assert (out / "grasp.png").exists() and (out / "path.png").exists()
+    assert summary["total_wall_s"] > 0
+    assert (out / "grasp.png").exists() and (out / "path.png").exists()
+
+
+def test_a_failed_episode_says_why_and_exits_non_zero(tmp_path, small_agent_config, monkeypatch, capsys):
+    from dataclasses import replace
+
+    from defcorn_agent.planning.grasp import GraspConfig
+
+    # 8 sampled grasps: none is free, the grasp stage fails
+    hopeless = replace(small_agent_config, grasp=GraspConfig(num_samples=8, chunk=8, keep=8, check_chunk=8, ik_tries=1))
+    out = tmp_path / "failed"
+    summary = run_demo(DemoConfig(out=out, seed=6, scene="table", views=2, command="Fetch the can.", oracle=True,
+                                  size=(48, 84), cache_dir=None, progress=False, agent=hopeless))
+    report = (out / "report.md").read_text()
+    assert summary["episode"]["success"] is False and summary["why"].startswith("planning failed at grasp")
+    assert "**Result: FAILED**" in report and f"**Why:** {summary['why']}" in report
+    # and the command line says so with its exit status
+    import defcorn_agent.demo as demo
+
+    monkeypatch.setattr(demo, "run_demo", lambda config: summary)
+    assert main(["--oracle", "--out", str(tmp_path / "cli"), "--no-progress"]) == 1
+    assert "FAILED (planning failed at grasp" in capsys.readouterr().out
 
 
 def test_a_command_must_name_objects_of_the_scene():
@@ -60,7 +80,7 @@ def test_demo_from_the_images_estimates_the_objects(tmp_path, small_agent_config
     perception = summary["plan"]["perception"]
     assert perception["source"] == "hull" and perception["objects_per_hypothesis"][0] >= 1
     report = (out / "report.md").read_text()
-    assert "ORACLE" not in report and ("**Why:**" in report) == (not summary["episode"]["success"])
+    assert "ORACLE" not in report
 
 
 class _Plan:
@@ -131,5 +151,14 @@ def test_the_default_episode_succeeds_with_oracle_states(tmp_path):
     camera.", ground-truth states. A change that breaks it fails here."""
     summary = run_demo(DemoConfig(out=tmp_path / "demo", oracle=True, cache_dir=None, progress=False))
     assert summary["plan"]["command"] == "Move the bottle to the right of the pink camera."
+    assert summary["plan"]["ok"], summary["plan"]["failure"]
+    assert summary["episode"]["success"], summary["why"]
+
+
+@pytest.mark.slow
+def test_the_default_episode_succeeds_from_the_images(tmp_path):
+    """The README's main command as a user runs it: the same episode, estimated from the three views."""
+    summary = run_demo(DemoConfig(out=tmp_path / "demo", cache_dir=None, progress=False))
+    assert not summary["oracle"] and summary["plan"]["perception"]["source"] == "hull"
     assert summary["plan"]["ok"], summary["plan"]["failure"]
     assert summary["episode"]["success"], summary["why"]
