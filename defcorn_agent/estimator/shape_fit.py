@@ -41,7 +41,6 @@ from defcorn_agent.estimator.model import project_points
 from defcorn_env.objects import (CATEGORIES, COLOURS, MATERIALS, SYMMETRIC_CATEGORIES, ObjectSpec, build_object,
                                  library_shape_ids)
 from defcorn_env.paths import ASSETS_DIR
-from defcorn_env.render.cameras import MAX_VIEWS
 
 
 @dataclass(frozen=True)
@@ -264,7 +263,7 @@ def fit_shapes(space: SearchSpace, objects: list[HullObject], voxel: float, fore
             fits.append(None)
             continue
         score = functools.partial(_score, space.canonical,
-                                  _padded_views(footprint, corner, intrinsics / stride, extrinsics), crop)
+                                  _device_views(footprint, corner, intrinsics / stride, extrinsics), crop)
         iou = score(shapes[near], scales[near], yaws[near], np.broadcast_to(base0, (len(near), 3)))
         top = near[np.argsort(-iou)[:config.refine_top]]
         steps = np.arange(-config.shift_steps, config.shift_steps + 1) * config.shift
@@ -280,31 +279,24 @@ def fit_shapes(space: SearchSpace, objects: list[HullObject], voxel: float, fore
     return fits
 
 
-_CHUNK = 512  # candidates scored per jitted call (a fixed shape: one compilation)
+_CHUNK = 512  # candidates scored per jitted call (a fixed shape: one compilation per crop size and view count)
 
 
 @functools.partial(jax.jit, static_argnames="crop")
-def _score_chunk(canonical, shapes, scales, yaws, bases, footprint, corner, intrinsics, extrinsics, view_mask,
-                 crop: int):
+def _score_chunk(canonical, shapes, scales, yaws, bases, footprint, corner, intrinsics, extrinsics, crop: int):
     return silhouette_iou(place(canonical[shapes], scales, yaws, bases), footprint, corner, intrinsics, extrinsics,
-                          crop, view_mask)
+                          crop)
 
 
-def _padded_views(footprint, corner, intrinsics, extrinsics) -> tuple[jax.Array, ...]:
-    """An object's footprints, crop corners and cameras padded to ``MAX_VIEWS`` views (copies of the first,
-    masked out) and the view mask, put on the device at once (both passes of its fit score against them)."""
-    views = len(footprint)
-
-    def pad(x):
-        return np.concatenate([x, np.repeat(x[:1], MAX_VIEWS - views, axis=0)])
-
-    return tuple(jax.device_put((pad(footprint), pad(corner), pad(intrinsics), pad(extrinsics),
-                                 np.arange(MAX_VIEWS) < views)))
+def _device_views(footprint, corner, intrinsics, extrinsics) -> tuple[jax.Array, ...]:
+    """An object's footprints, crop corners and cameras, put on the device at once (both passes of its fit
+    score against them). Not padded to a fixed view count: padded views would cost as much as real ones."""
+    return tuple(jax.device_put((footprint, corner, intrinsics, extrinsics)))
 
 
 def _score(canonical, views: tuple[jax.Array, ...], crop: int, shapes, scales, yaws, bases) -> np.ndarray:
     """(C,) IoU of candidates given as rows (C,) of shape, scale, yaw and bases (C, 3) against ``views``
-    (``_padded_views``), in fixed-size chunks: one compilation per crop size."""
+    (``_device_views``), in fixed-size chunks."""
     out = []
     for lo in range(0, len(shapes), _CHUNK):  # every chunk dispatched before any is read back
         idx = np.resize(np.arange(lo, min(lo + _CHUNK, len(shapes))), _CHUNK)
