@@ -110,7 +110,8 @@ def test_latent_plan_is_collision_free_in_mujoco(shelf):
     # the agent's threshold (AgentConfig.collision_threshold, -1): at 0 the plan grazes the shelf by 2.6 mm here
     checker = CollisionChecker(params, config, build_latent_robot(params, config, env.scene.robot_base), obstacles,
                                threshold=-1.0)
-    plan = plan_motion(checker, obs["qpos"][:7], obs[OBS_GOAL_QPOS], MotionConfig(seed=0))
+    # bounded by iterations alone: the same plan however loaded the machine is (a wall-clock budget is not)
+    plan = plan_motion(checker, obs["qpos"][:7], obs[OBS_GOAL_QPOS], MotionConfig(seed=0, max_seconds=float("inf")))
     _, reward, _, _, info = env.step({"path": plan.action()})
     print("latent plan:", info["report"], f"{plan.seconds:.2f} s, {plan.checked} configurations checked")
     assert reward == 1.0
