@@ -245,8 +245,7 @@ class DefCornAgent:
             notify(stage)
             start = time.perf_counter()
             if hypotheses is None:
-                robot = robot_capsules(self.latent.at(np.asarray(obs[C.OBS_ROBOT_BASE], np.float32)),
-                                       obs[C.OBS_QPOS])
+                robot = robot_capsules(obs[C.OBS_ROBOT_BASE], obs[C.OBS_QPOS])
                 hypotheses = self.perception(obs[C.OBS_IMAGES], obs[C.OBS_INTRINSICS], obs[C.OBS_EXTRINSICS],
                                              obs[C.OBS_BOXES], exclude=robot)
             plan.hypotheses = hypotheses

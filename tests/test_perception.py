@@ -113,7 +113,7 @@ def test_the_robot_seen_in_the_views_is_not_an_object(oricorn):
     # from the observation's joints and base, carve nothing
     import gymnasium as gym
 
-    from defcorn_agent.planning.latent_robot import build_latent_robot, robot_capsules
+    from defcorn_agent.planning.latent_robot import robot_capsules
     from defcorn_env import conventions as C
 
     env = gym.make("defcorn/PickPlace-v0", num_views=3, height=64, width=112, scene_kind="table")
@@ -127,6 +127,6 @@ def test_the_robot_seen_in_the_views_is_not_an_object(oricorn):
         return np.linalg.norm(np.asarray(hyp.states.c[0])[hyp.mask[0], :2] - base[:2], axis=1) < 0.15
 
     assert at_robot(perception(*views)).any()   # the premise: without the exclusion, the robot is taken for one
-    capsules = robot_capsules(build_latent_robot(*oricorn).at(base), obs[C.OBS_QPOS])
+    capsules = robot_capsules(base, obs[C.OBS_QPOS])
     hyp = perception(*views, exclude=capsules)
     assert not at_robot(hyp).any() and hyp.mask[0].sum() >= 2

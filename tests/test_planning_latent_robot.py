@@ -68,10 +68,8 @@ def test_link_states_are_the_encoding_of_the_moved_links(mujoco_panda):
 
 def test_robot_capsules_hold_the_links_where_mujoco_puts_them(mujoco_panda):
     model, data = mujoco_panda
-    config = small_config()
-    latent = build_latent_robot(init_params(jax.random.PRNGKey(0), config), config, BASE)
     q = np.array([0.4, -0.3, 0.2, -2.0, 0.5, 1.2, -0.6])
-    segments, radii = robot_capsules(latent, np.concatenate([q, [0.04, 0.04]]))   # an observation's qpos (9,)
+    segments, radii = robot_capsules(BASE, np.concatenate([q, [0.04, 0.04]]))   # an observation's qpos (9,)
     assert segments.shape == (len(LINK_NAMES), 2, 3) and radii.shape == (len(LINK_NAMES),)
     points = link_geometry()[0]
     data.qpos[:7] = q

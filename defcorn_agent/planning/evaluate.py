@@ -73,13 +73,12 @@ def perception_fn(perception) -> StatesFn:
     from defcorn_agent.perception import NothingSeenError, placeholder_states
 
     calls = [0]
-    latent = build_latent_robot(perception.oricorn_params, perception.oricorn_config)
 
     def states_fn(obs: dict, info: dict) -> SceneStates:
         calls[0] += 1
         start = time.perf_counter()
         try:
-            robot = robot_capsules(latent.at(np.asarray(obs[OBS_ROBOT_BASE], np.float32)), obs[OBS_QPOS])
+            robot = robot_capsules(obs[OBS_ROBOT_BASE], obs[OBS_QPOS])
             hyp = perception(obs["images"], obs["intrinsics"], obs["extrinsics"], obs[OBS_BOXES],
                              key=jax.random.PRNGKey(perception.config.seed + calls[0]), exclude=robot)
         except NothingSeenError:  # one masked placeholder slot

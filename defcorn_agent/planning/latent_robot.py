@@ -171,12 +171,16 @@ def link_poses(latent: LatentRobot, q: jax.Array):
     return rots[idx], poss[idx]
 
 
-def robot_capsules(latent: LatentRobot, q) -> tuple[np.ndarray, np.ndarray]:
-    """World capsules holding the robot's links at arm joints q (7,) (the first 7 of an observation's qpos):
-    segments (L, 2, 3) and radii (L,) in metres, numpy (e.g. what perception must not take for an object)."""
-    rots, poss = link_poses(latent, jnp.asarray(np.asarray(q, np.float32).reshape(-1)[:7]))
-    segments = jnp.einsum("lij,lej->lei", rots, latent.segments) + poss[:, None]
-    return np.asarray(segments, np.float32), np.asarray(latent.capsule_radius, np.float32)
+def robot_capsules(base_pos, q) -> tuple[np.ndarray, np.ndarray]:
+    """World capsules holding the links of the robot whose base stands at base_pos (3,), at arm joints q (7,)
+    (the first 7 of an observation's qpos): segments (L, 2, 3) and radii (L,) in metres, numpy (e.g. what
+    perception must not take for an object). Geometry alone: no encoder, no LatentRobot needed."""
+    segments, radii = link_geometry()[4:]
+    rots, poss = forward_kinematics(panda_kinematics(), jnp.asarray(np.asarray(q, np.float32).reshape(-1)[:7]),
+                                    jnp.asarray(base_pos, jnp.float32), jnp.eye(3))
+    idx = np.asarray(link_bodies())
+    world = jnp.einsum("lij,lej->lei", rots[idx], jnp.asarray(segments)) + poss[idx][:, None]
+    return np.asarray(world, np.float32), np.asarray(radii, np.float32)
 
 
 def link_states(latent: LatentRobot, q: jax.Array) -> ObjectState:
@@ -248,8 +252,12 @@ def build_latent_robot(params, config: OricornConfig, base_pos=(0.0, 0.0, 0.0), 
     """Encode the Panda's links once with f_enc (``params`` of ``config``); base at base_pos (3,)."""
     points, centroids, reps, radii, segments, capsule_radii = link_geometry(num_points, seed)
     links = encode_padded(params, config, points, centroids, reps)
-    names = chain_body_names()
-    body = tuple(names.index(f"panda0_link{i}") for i in range(8)) + (names.index(robot.HAND_BODY),)
     return LatentRobot(links=links, radius=jnp.asarray(radii), segments=jnp.asarray(segments),
                        capsule_radius=jnp.asarray(capsule_radii), kinematics=panda_kinematics(),
-                       base_pos=jnp.asarray(base_pos, jnp.float32), base_rot=jnp.eye(3), body=body)
+                       base_pos=jnp.asarray(base_pos, jnp.float32), base_rot=jnp.eye(3), body=link_bodies())
+
+
+def link_bodies() -> tuple[int, ...]:
+    """(L,) the index in the kinematic chain (``chain_body_names``) of each of LINK_NAMES' bodies."""
+    names = chain_body_names()
+    return tuple(names.index(f"panda0_link{i}") for i in range(8)) + (names.index(robot.HAND_BODY),)
