@@ -40,5 +40,4 @@ bench motion motion --scenes 200 --perception hull --orion-scenes 2 &
   --estimator assets/estimator --no-progress --out "$logs/grounding_est.json" > "$logs/grounding_est.log" 2>&1; } &
 wait
 log "done"
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish

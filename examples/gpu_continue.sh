@@ -95,5 +95,4 @@ if [ -f "$weights/meta.json" ]; then
   du -sb "$weights" "$res/oricorn_continue.tgz" >> "$logs/stages.txt"
 fi
 log "done in $(( $(date +%s) - began )) s"
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish

@@ -88,5 +88,4 @@ estimation def_low_threshold runs/def/weights --threshold "${THRESHOLD_LOW:-0.2}
 for variant in $baselines; do estimation "$variant" "runs/$variant/weights" & done
 wait  # also for the planning benchmarks
 log "done"
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish

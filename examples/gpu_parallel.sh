@@ -14,8 +14,7 @@ res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
 source examples/gpu_lib.sh
-nvidia-smi -L > "$logs/device.txt" 2>&1
-nproc >> "$logs/device.txt"
+record_device
 seconds=${THROUGHPUT_SECONDS:-60}
 steps=${PARALLEL_STEPS:-300}
 model=${PARALLEL_MODEL:-default}
@@ -73,5 +72,4 @@ print(text)
 PY
 log "done"
 cp "$logs"/throughput_*.json "$res/" 2>/dev/null
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish

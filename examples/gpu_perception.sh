@@ -11,8 +11,7 @@ res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
 source examples/gpu_lib.sh
-nvidia-smi -L > "$logs/device.txt" 2>&1
-nproc >> "$logs/device.txt"
+record_device
 minutes=${BENCH_MINUTES:-12}
 limit=$(python -c "print(int(60 * $minutes + 300))")
 
@@ -47,5 +46,4 @@ bench motion_hull motion --scenes 200 --perception hull --orion-scenes 0 &
   estimation estimation_ceiling --oracle; } &
 wait
 log "done"
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish

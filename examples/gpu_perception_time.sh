@@ -9,8 +9,7 @@ res=${res:-runs/results}
 logs=$res/logs
 mkdir -p "$logs"
 source examples/gpu_lib.sh
-nvidia-smi -L > "$logs/device.txt" 2>&1
-nproc >> "$logs/device.txt"
+record_device
 log "1 TEST scenes"
 data=runs/scenes_test_time
 [ -f "$data/manifest.json" ] || python -m defcorn_env.datagen.cli scenes --out "$data" --shards 1 \
@@ -19,5 +18,4 @@ log "2 perception time"
 python benchmarks/perception_time.py --data "$data" --scenes "${GPU_SCENES:-16}" --repeats 2 \
   > "$logs/perception_time.json" 2> "$logs/perception_time.log" && cp "$logs/perception_time.json" "$res/"
 log "done"
-tar czf "$res/results.tgz.part" -C "$res" logs && mv "$res/results.tgz.part" "$res/results.tgz"
-touch "$res/done"
+finish
